@@ -24,13 +24,14 @@ Run: ``PYTHONPATH=. python benchmarks/bench_latency.py`` (about 30 s per layout)
 
 import argparse
 import os
+import subprocess
 import sys
 import tempfile
 import time
 from types import SimpleNamespace
 
 from dynamixel_sdk import PortHandler
-from periwave_ros import bringup
+from periwave_ros import bringup, trial_runner
 from periwave_ros.bag_recorder import BagRecorder
 from periwave_ros.cable_kinematics import CableKinematicsNode
 from periwave_ros.core import control_table as ct
@@ -90,8 +91,8 @@ def instrument() -> None:
     def timed_goals(node, msg):
         stamp = _stamp_ns(msg)
         PROBE.mark('bridge_in', stamp)
+        PROBE.latest_goal_stamp = stamp  # before: the callback may write the goal itself
         on_goals(node, msg)
-        PROBE.latest_goal_stamp = stamp
 
     write_port = PortHandler.writePort
 
@@ -114,17 +115,25 @@ def percentile(ordered, fraction):
     return ordered[min(len(ordered) - 1, int(fraction * len(ordered)))]
 
 
-def run_layout(layout: str, seconds: float, domain_id: int, lead_s: float) -> dict:
+def start_recorder_process(bags: str, domain_id: int):
+    """Start a recording bag_recorder in a process of its own (``--recorder process``)."""
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
+    return subprocess.Popen([sys.executable, '-m', 'periwave_ros.bag_recorder', '--ros-args',
+                             '-p', f'output_dir:={bags}'], env=env, start_new_session=True)
+
+
+def run_layout(layout: str, seconds: float, domain_id: int, lead_s: float,
+               recorder_in: str = 'process') -> dict:
     """Run the stack with one layout; return the latency figures [ms]."""
     PROBE.__init__()
-    args = SimpleNamespace(baud=1_000_000, return_delay_us=0.0, no_pace=False)
+    args = SimpleNamespace(baud=1_000_000, return_delay_us=0.0, no_pace=False, world=None)
     bus, port = bringup.start_virtual_servos(args)
     context = Context()
     rclpy.init(context=context, domain_id=domain_id)
     spinners = bringup.Spinners(context)
     scratch = tempfile.mkdtemp(prefix='bench_latency_')
     nodes = []
-    bridge = recorder = None
+    bridge = recorder = recorder_process = None
     try:
         monitor = bringup.TrialMonitor(context)
         nodes.append(monitor)
@@ -136,13 +145,18 @@ def run_layout(layout: str, seconds: float, domain_id: int, lead_s: float) -> di
         bridge = DynamixelBridgeNode(context=context, parameter_overrides=[
             Parameter('port', value=port),
             Parameter('calibration_file', value=os.path.join(scratch, 'calibration.yaml'))])
-        recorder = BagRecorder(context=context, parameter_overrides=[
-            Parameter('output_dir', value=os.path.join(scratch, 'bags'))])
-        nodes += [gait, kinematics, bridge, recorder]
+        bags = os.path.join(scratch, 'bags')
+        if recorder_in == 'inline':
+            recorder = BagRecorder(context=context, parameter_overrides=[
+                Parameter('output_dir', value=bags)])
+        else:
+            recorder_process = start_recorder_process(bags, domain_id)
+        nodes += [gait, kinematics, bridge] + ([recorder] if recorder is not None else [])
         bridge.start()
         bringup.spin_stack(spinners, gait=gait, kinematics=kinematics, bridge=bridge,
                            recorder=recorder, layout=layout)
-        recorder.start_recording()
+        if recorder is not None:
+            recorder.start_recording()
         bringup.wait_for(lambda: monitor.bridge_state not in (None, 'starting'), 10,
                          'the bridge')
         for srv, name, request in (
@@ -176,6 +190,8 @@ def run_layout(layout: str, seconds: float, domain_id: int, lead_s: float) -> di
             node.destroy_node()
         rclpy.try_shutdown(context=context)
         bringup.stop_virtual_servos(bus)
+        if recorder_process is not None:
+            trial_runner.stop_recorder_process(recorder_process)
     return summarize(layout, lead, load_before, load_after, bridge_text)
 
 
@@ -219,6 +235,9 @@ def main(argv=None) -> int:
     parser.add_argument('--layouts', nargs='+', default=list(bringup.LAYOUTS),
                         choices=bringup.LAYOUTS)
     parser.add_argument('--seconds', type=float, default=20.0, help='measured per layout')
+    parser.add_argument('--recorder', choices=('process', 'inline'), default='process',
+                        help="where the bag recorder runs: a process of its own (bringup's "
+                        "default) or bringup's process (--recorder-inline)")
     parser.add_argument('--domain-id', type=int, default=int(os.environ.get(
         'ROS_DOMAIN_ID', '142')), help='ROS domain (default: ROS_DOMAIN_ID or 142)')
     parser.add_argument('--lead-ms', type=float, default=bringup.GAIT_LEAD_S * 1e3,
@@ -229,7 +248,8 @@ def main(argv=None) -> int:
     print(f'bench_latency: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} '
           f'(1 min) at the start; gait 100 Hz, bridge 100 Hz, paced 1 Mbit/s virtual bus')
     for layout in args.layouts:
-        print_result(run_layout(layout, args.seconds, args.domain_id, args.lead_ms * 1e-3))
+        print_result(run_layout(layout, args.seconds, args.domain_id, args.lead_ms * 1e-3,
+                                args.recorder))
     return 0
 
 

@@ -65,16 +65,16 @@ class CableKinematicsNode(Node):
             self.get_logger().error(f'joint_targets refused, no motor goal sent: {error}',
                                     throttle_duration_sec=THROTTLE_S)
             return
+        goals = JointState()  # first: the bridge waits for it, nobody waits for cable_lengths
+        goals.header.stamp = msg.header.stamp
+        goals.name, goals.position, goals.velocity = cords_to_motors(cords, self._motors)
+        self._goals_pub.publish(goals)
         cables = JointState()
         cables.header.stamp = msg.header.stamp
         cables.name = cords.names
         cables.position = cords.lengths
         cables.velocity = cords.rates
         self._cables_pub.publish(cables)
-        goals = JointState()
-        goals.header.stamp = msg.header.stamp
-        goals.name, goals.position, goals.velocity = cords_to_motors(cords, self._motors)
-        self._goals_pub.publish(goals)
 
     def _on_motor_states(self, msg: JointState) -> None:
         try:

@@ -112,6 +112,12 @@ class DynamixelBridgeNode(LifecycleNode):
         self._core_lock = threading.RLock()
         self._cycle_thread: Optional[threading.Thread] = None
         self._cycle_stop = threading.Event()
+        # set by an accepted motor_goals message (and by a stop): the control thread writes
+        # goals as they arrive, at most once between two cycles (see _wait_for_deadline)
+        self._goals_arrived = threading.Event()
+        self._early_goals: Optional[Dict[int, int]] = None
+        self._phase = bl.GoalPhase()  # steers the cycle so that goals meet an idle bus
+        self.early_writes = 0  # goal writes made on arrival, between cycles (benchmarks)
         self._cycle_error: Optional[BaseException] = None
         self._cycle_failed = self.create_guard_condition(self._raise_cycle_error)
         self._period = 1.0 / self._params.values.control_rate
@@ -259,6 +265,9 @@ class DynamixelBridgeNode(LifecycleNode):
         self._period = 1.0 / p.control_rate
         self._slow_timer = self.create_timer(p.diagnostics_period, self._on_slow)
         self._cycle_stop = threading.Event()
+        self._goals_arrived.clear()
+        self._early_goals = None
+        self._phase = bl.GoalPhase()
         sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
         self._cycle_thread = threading.Thread(target=self._control_loop, name='dxl_control',
                                               daemon=True)
@@ -270,6 +279,7 @@ class DynamixelBridgeNode(LifecycleNode):
             self._slow_timer = None
         thread, self._cycle_thread = self._cycle_thread, None
         self._cycle_stop.set()
+        self._goals_arrived.set()
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout=5.0)
 
@@ -278,34 +288,85 @@ class DynamixelBridgeNode(LifecycleNode):
         Run the control cycle at absolute deadlines in a thread of its own.
 
         The executor then only wakes for goals, services and the slow timer, and a cycle never
-        waits behind them (nor they behind its serial I/O, beyond the shared lock). A cycle
-        that falls more than a period behind restarts the schedule from now: no burst of
-        catch-up cycles. An exception ends the loop and is raised again on the executor (the
+        waits behind them (nor they behind its serial I/O, beyond the shared lock). Goals that
+        arrive between two cycles are written at once (:meth:`_wait_for_deadline`), so they
+        reach the wire within about a millisecond of their arrival, not up to a period later.
+        A cycle that falls more than a period behind restarts the schedule from now: no burst
+        of catch-up cycles. An exception ends the loop and is raised again on the executor (the
         node's exit path then turns torque off).
         """
         stop = self._cycle_stop
         deadline = time.monotonic()
+        busy = 0.0
         while not stop.is_set():
             period = self._period
             deadline += period
-            delay = deadline - time.monotonic()
-            if delay > 0.0:
-                stop.wait(delay)
-            elif -delay > period:
-                deadline = time.monotonic()
-            if stop.is_set() or not self._lock.acquire(timeout=period):
-                continue
-            cpu_before = time.thread_time()
             try:
-                self._on_cycle()
-                self.control_thread_cpu_s += time.thread_time() - cpu_before
+                delay = self._wait_for_deadline(deadline)
+                if delay < -period:
+                    deadline = time.monotonic()
+                if stop.is_set() or not self._lock.acquire(timeout=period):
+                    continue
+                started = time.monotonic()
+                deadline += self._phase.shift(started, period, busy)
+                try:
+                    self._timed(self._on_cycle)
+                finally:
+                    self._lock.release()
+                busy = time.monotonic() - started
             except Exception as error:  # noqa: B902 (handed to the executor, not swallowed)
                 if self.context.ok():
                     self._cycle_error = error
                     self._cycle_failed.trigger()
                 return
+
+    def _timed(self, step) -> None:
+        cpu_before = time.thread_time()
+        step()
+        self.control_thread_cpu_s += time.thread_time() - cpu_before
+
+    def _wait_for_deadline(self, deadline: float) -> float:
+        """
+        Wait for ``deadline``; write goals that arrive meanwhile, once. Return the delay left.
+
+        One early write at most between two cycles: a publisher faster than the control rate
+        then costs no more bus time than one at the rate (the cycle writes the rest).
+        """
+        stop, arrived = self._cycle_stop, self._goals_arrived
+        while True:
+            delay = deadline - time.monotonic()
+            if delay <= 0.0 or stop.is_set():
+                return delay
+            if self._early_goals is not None:  # written since the last cycle
+                stop.wait(delay)
+                continue
+            if not arrived.wait(delay):
+                continue
+            arrived.clear()
+            if stop.is_set() or not self._lock.acquire(timeout=max(delay, 0.0)):
+                continue
+            try:
+                if self._early_goals is None:
+                    self._timed(self._write_arrived_goals)
             finally:
                 self._lock.release()
+
+    def _write_arrived_goals(self) -> None:
+        """Write the goals that just arrived (between cycles, under the node lock)."""
+        with self._core_lock:
+            if self._core.state not in (bl.BridgeState.RUNNING, bl.BridgeState.HOLDING):
+                return
+            goals, event = self._core.goals_for_cycle(self._now())
+            self._log_event(event)
+            if self._core.state != bl.BridgeState.RUNNING or not goals:
+                return
+        try:
+            self._bus.sync_write_goal_positions(goals)
+        except DxlError as error:
+            self._on_bus_error(error)
+            return
+        self._early_goals = goals
+        self.early_writes += 1
 
     def _raise_cycle_error(self) -> None:
         if self._cycle_error is not None:
@@ -508,17 +569,14 @@ class DynamixelBridgeNode(LifecycleNode):
                     self._try_reconnect()
                     return
                 goals = self._decide_goals(started)
-            if goals:
+            early, self._early_goals = self._early_goals, None
+            if goals and goals != early:  # unchanged since the early write: not sent twice
                 self._bus.sync_write_goal_positions(goals)
             states, errors = self._bus.read_states()
             with self._core_lock:
                 events = self._take_states(states, errors)
         except DxlError as error:
-            with self._core_lock:
-                if error.port_lost:
-                    self._lose_port(error)
-                elif self._every('cycle error', THROTTLE_S):
-                    self.get_logger().error(f'control cycle: {error}')
+            self._on_bus_error(error)
             return
         with self._core_lock:
             for event in events:
@@ -531,6 +589,13 @@ class DynamixelBridgeNode(LifecycleNode):
             self.get_logger().warning(
                 f'control cycle late or overran: {1e3 * duration:.2f} ms (period '
                 f'{1e3 * period:.2f} ms, {self.stats.missed} so far)')
+
+    def _on_bus_error(self, error: DxlError) -> None:
+        with self._core_lock:
+            if error.port_lost:
+                self._lose_port(error)
+            elif self._every('cycle error', THROTTLE_S):
+                self.get_logger().error(f'control cycle: {error}')
 
     def _decide_goals(self, started: float) -> Dict[int, int]:
         """Keep the watchdog and profiles up to date; return this cycle's goals."""
@@ -727,8 +792,13 @@ class DynamixelBridgeNode(LifecycleNode):
                     '(two stacks in one ROS domain?)')
         self._log_event(self._core.publisher_conflict(text))
 
-    @_core_locked
     def _on_goals(self, msg: JointState) -> None:
+        self._phase.goal_arrived(time.monotonic())
+        if self._accept_goals(msg):
+            self._write_or_wake()
+
+    @_core_locked
+    def _accept_goals(self, msg: JointState) -> bool:
         self._check_goal_publishers()
         now = self._now()
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
@@ -746,6 +816,27 @@ class DynamixelBridgeNode(LifecycleNode):
                     self.get_logger().info(f'motor_goals not followed: {refusal}')
             elif self._every('refused', THROTTLE_S):
                 self.get_logger().warning(f'motor_goals refused, nothing written: {refusal}')
+            return False
+        return True
+
+    def _write_or_wake(self) -> None:
+        """
+        Write accepted goals now if the bus is free; else leave them to the control thread.
+
+        Written here (on the executor thread) the goals skip a hand-over of the GIL to the
+        control thread; while the thread holds the bus (a cycle, a service) it writes them as
+        soon as it lets go. Either way one early write at most between two cycles.
+        """
+        if self._cycle_thread is None or self._early_goals is not None:
+            return
+        if not self._lock.acquire(blocking=False):
+            self._goals_arrived.set()
+            return
+        try:
+            if self._early_goals is None and self._cycle_thread is not None:
+                self._timed(self._write_arrived_goals)
+        finally:
+            self._lock.release()
 
     # -- services ---------------------------------------------------------------------------
     def _connected(self) -> bool:

@@ -644,6 +644,24 @@ def test_goals_reach_the_goal_registers_and_states_come_back(rig):
     assert values['state'] == 'RUNNING' and float(values['cycle_time_median_ms']) > 0.0
 
 
+def test_a_goal_is_written_when_it_arrives_not_at_the_next_cycle(rig):
+    # one cycle a second: a goal sent just after a cycle used to wait ~1 s for the next one
+    made = rig(torque_policy='on_start', control_rate=1.0, bus_watchdog=0.0,
+               command_timeout=5.0)
+    made.stream([0.0] * 8, 0.3)
+    made.wait_state('running')
+    for step, angle in enumerate((0.1, 0.2, 0.3), start=1):
+        count = len(made.states)
+        made.h.spin_until(lambda: len(made.states) > count, 5, 'a control cycle')
+        sent = time.monotonic()
+        made.send([angle] * 8)
+        made.h.spin_until(lambda: made.registers(ct.GOAL_POSITION, ids=[1]) == [
+            ticks(made, 'motor1', angle)], 5, f'goal {step} on the bus')
+        waited = time.monotonic() - sent
+        assert waited < 0.5, f'goal {step} reached the bus {waited:.3f} s after it was sent'
+    assert made.node.stats.cycles <= 8  # still one cycle a second
+
+
 def test_one_sync_write_and_one_sync_read_per_cycle(rig):
     made = rig(torque_policy='on_start', diagnostics_period=60.0)
     made.stream([0.1] * 8, 0.3)
@@ -1056,6 +1074,7 @@ def test_bridge_state_is_the_bare_name_documented_in_one_place(rig):
         assert '`starting`, `ready`' not in text and 'starting / ready' not in text, name
         assert 'bridge_state.md' in text, name
     made = rig(torque_policy='on_start')  # ready, holding, running, fault, estop, ready
+    made.wait_state('holding')  # latched, depth 1: seen before the goals make it running
     made.stream([0.1] * 8, 0.3)
     made.wait_state('running')
     made.bus.set_hardware_error(2, 'overload')

@@ -22,7 +22,7 @@ from periwave_ros.core.bridge_params import (  # noqa: F401
     watchdog_units)
 from periwave_ros.core.calibration import (  # noqa: F401
     calibration_path, CALIBRATION_VERSION, CalibrationError, load_calibration, save_calibration)
-from periwave_ros.core.cycle_stats import CycleStats  # noqa: F401
+from periwave_ros.core.cycle_stats import CycleStats, GoalPhase  # noqa: F401
 from periwave_ros.core.goals import (  # noqa: F401
     check_goals, GoalRefused, GoalSlew, MAX_GOAL_GAP_S, MAX_SLEW_DT_S, NORMAL_SPEED_RAD_S)
 from periwave_ros.core.motors import (  # noqa: F401

@@ -52,3 +52,45 @@ class CycleStats:
                 'cycle_p99_ms': 1e3 * self.percentile(0.99),
                 'cycle_max_ms': 1e3 * self.maximum,
                 'cycles': self.cycles, 'missed_cycles': self.missed}
+
+
+@dataclass
+class GoalPhase:
+    """
+    Steer the control cycle's phase so that goals arrive while the bus is idle.
+
+    A cycle holds the bus for its duration (the Sync Write and Sync Read); a goal that arrives
+    then waits for the cycle to end before it can be written. Goals from a periodic gait keep
+    one phase relative to the cycle, so a stack can sit with every goal arriving mid-cycle.
+    After each cycle :meth:`shift` returns how far to move the next deadline [s] so that the
+    first goal of a cycle arrives halfway through the idle part of the period: a share
+    ``gain`` of the phase error, at most ``max_shift`` of the period per cycle (cycles stay at
+    the control rate; a deadline moves by 0.5 ms at most at 100 Hz).
+    """
+
+    gain: float = 0.25
+    max_shift: float = 0.05
+    _cycle_start: Optional[float] = None
+    _first_goal: Optional[float] = None
+
+    def goal_arrived(self, when: float) -> None:
+        """Note a goal's arrival [s, monotonic] (the first one of a cycle counts)."""
+        if self._first_goal is None and self._cycle_start is not None \
+                and when >= self._cycle_start:
+            self._first_goal = when
+
+    def shift(self, start: float, period: float, busy: float) -> float:
+        """
+        Start a cycle at ``start``; return the shift [s] for the next deadline.
+
+        ``busy`` is how long the previous cycle held the bus [s]. No goal in the previous
+        cycle (a stopped or slower publisher): no shift.
+        """
+        previous, first = self._cycle_start, self._first_goal
+        self._cycle_start, self._first_goal = start, None
+        if previous is None or first is None or period <= 0.0:
+            return 0.0
+        target = 0.5 * (min(busy, period) + period)
+        error = (first - previous - target + 0.5 * period) % period - 0.5 * period
+        limit = self.max_shift * period
+        return max(-limit, min(limit, self.gain * error))
