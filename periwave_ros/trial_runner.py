@@ -43,7 +43,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
-from std_msgs.msg import String
+from std_msgs.msg import Bool, String
 from std_srvs.srv import SetBool, Trigger
 
 # bridge states that abort a trial; `ready` (torque off) too, once the trial has started
@@ -73,8 +73,10 @@ class RunnerNode(Node):
         self.pose_last: Optional[float] = None
         self.gate = threading.Event()
         self.answers: 'queue.Queue[str]' = queue.Queue()
+        self.twin_climbed: Optional[bool] = None  # twin/climbed, where a twin publishes it
         self.create_subscription(String, 'gait_state', self._on_gait_state, LATCHED)
         self.create_subscription(String, 'bridge_state', self._on_bridge_state, LATCHED)
+        self.create_subscription(Bool, 'twin/climbed', self._on_climbed, LATCHED)
         self.pose_topic = pose_topic
         # sensor-data QoS (best effort) matches both reliable and best-effort mocap bridges
         self.create_subscription(PoseStamped, pose_topic, self._on_pose,
@@ -89,6 +91,9 @@ class RunnerNode(Node):
 
     def _on_bridge_state(self, msg: String) -> None:
         self.bridge_state = msg.data
+
+    def _on_climbed(self, msg: Bool) -> None:
+        self.twin_climbed = bool(msg.data)
 
     def _on_pose(self, msg: PoseStamped) -> None:
         self.pose_count += 1
@@ -170,6 +175,8 @@ class SessionOptions:
     bag_dir: Optional[str] = None           # sets the recorder's output_dir
     gait_node: str = '/gait_generator'
     recorder_node: str = '/bag_recorder'
+    twin_node: str = '/twin'                # a twin there: placed before each trial, and
+    #                                         twin/climbed gives the outcome
     interactive: bool = True                # read the gate and outcomes from stdin
     pose_silence: float = 2.0               # s without a pose before a trial: warn
     finish_margin: float = 30.0             # s beyond the expected trial time: give up
@@ -223,6 +230,7 @@ class TrialSession:
         self.aborted: Dict[int, str] = {}
         self._bag_open = False
         self._current: Optional[proto.Trial] = None
+        self._twin = False
 
     # -- the session ---------------------------------------------------------------------
     def run(self) -> int:
@@ -285,6 +293,12 @@ class TrialSession:
         if o.bag_dir is not None:
             values['output_dir'] = str(Path(o.bag_dir).resolve())
         self.node.set_parameters_each(o.recorder_node, values)
+        reset = f'{o.twin_node}/reset'
+        self._twin = any(name == reset for name, _ in self.node.get_service_names_and_types())
+        if self._twin:
+            self.out(f'twin found ({o.twin_node}): each trial starts with the robot placed at '
+                     'the start' + (', its outcome is twin/climbed'
+                                    if self.protocol.outcome == 'success_failure' else ''))
         topics = self.node.get_parameters(o.recorder_node, ['topics'])['topics']
         if topics and values['mocap_topic'] not in topics:
             self.out(f'[WARN] the recorder records only {list(topics)}: '
@@ -321,6 +335,8 @@ class TrialSession:
         while not node.answers.empty():  # an answer left from an earlier trial is stale
             node.answers.get_nowait()
         self._to_neutral()
+        if self._twin:
+            self._place_twin(trial)
         self._check_pose()
         self._gate(trial)
         word = node.bridge_word
@@ -380,7 +396,7 @@ class TrialSession:
             self._tick(0.02)
         outcome = ''
         if protocol.outcome == 'success_failure':
-            outcome = self._ask_outcome(trial)
+            outcome = self._twin_outcome() if self._twin else self._ask_outcome(trial)
         self._close_bag(trial, proto.STATUS_COMPLETED, outcome=outcome)
         self._current = None
 
@@ -393,6 +409,21 @@ class TrialSession:
         node.trigger(f'{o.gait_node}/stop')
         self._wait(lambda: node.gait_state in ('stopped', 'finished'), 60.0,
                    'the gait to reach the neutral pose')
+
+    def _place_twin(self, trial: proto.Trial) -> None:
+        """Put the twin's robot at the start (what a lab does by hand before a trial)."""
+        reply = self.node.trigger(f'{self.options.twin_node}/reset', timeout=10.0)
+        if not reply.success:
+            self._open_bag(trial)
+            raise self._abort(f'the twin could not place the robot: {reply.message}')
+        self.node.twin_climbed = False  # the latched false follows; nothing climbed yet
+        self.out(f'  twin: {reply.message}')
+
+    def _twin_outcome(self) -> str:
+        """Return the trial's outcome from twin/climbed (the twin's own measure)."""
+        outcome = 'success' if self.node.twin_climbed else 'failure'
+        self.out(f'  outcome from twin/climbed: {outcome}')
+        return outcome
 
     def _wait_pose_recorded(self, timeout: float = 10.0) -> None:
         """Wait until the recorder subscribes to the pose topic (if anything publishes it)."""

@@ -9,7 +9,8 @@ ROS node run in a child process (:mod:`periwave_ros.core.twin.plant`). The node 
 the body pose on ``pose_topic`` (default ``/mocap/pose``, the recorder's motion-capture topic:
 geometry_msgs/PoseStamped, the module centres' mean and the head's orientation),
 ``twin/module_poses`` (geometry_msgs/PoseArray, head first) and ``twin/climbed``
-(std_msgs/Bool, latched: a pair of legs on top of the step).
+(std_msgs/Bool, latched: a pair of legs on top of the step). ``~/reset`` (std_srvs/Trigger)
+puts the robot back at the start, as a lab places the robot between trials.
 
     twin [--ids 1-8] [--baud 1000000] [--pace] [--return-delay-us US] [--link PATH]
          [--ros-args -p world:=step -p step_height:=0.12 ...]
@@ -50,6 +51,7 @@ def _make_node(link: PlantLink, ready):
     from periwave_ros.ros_params import NodeParameters
     from rclpy.node import Node
     from std_msgs.msg import Bool
+    from std_srvs.srv import Trigger
 
     class TwinNode(Node):
         """Steps the physics; publishes what the simulated robot does."""
@@ -68,6 +70,7 @@ def _make_node(link: PlantLink, ready):
             self._climbed_pub = self.create_publisher(Bool, 'twin/climbed', LATCHED)
             self._climbed = False
             self._climbed_pub.publish(Bool(data=False))
+            self.create_service(Trigger, '~/reset', self._on_reset)
             self.create_timer(1.0 / p.pose_rate, self._publish)
             self.create_timer(10.0, self._report)
             robot = link.robot
@@ -93,6 +96,18 @@ def _make_node(link: PlantLink, ready):
                 self._climbed_pub.publish(Bool(data=True))
                 self.get_logger().info(f'climbed: a pair of legs on top at t = '
                                        f'{snap.sim_time:.1f} s')
+
+        def _on_reset(self, request, response):
+            """~/reset: the robot back at the start, climbed cleared (between trials)."""
+            response.success = self._loop is not None and self._loop.reset()
+            if response.success:
+                self._climbed = False
+                self._climbed_pub.publish(Bool(data=False))
+                response.message = 'the robot is back at the start, straight and settled'
+            else:
+                response.message = 'the physics did not place the robot within 5 s'
+            self.get_logger().info(f'~/reset: {response.message}')
+            return response
 
         def _report(self) -> None:
             snap = link.snapshot()

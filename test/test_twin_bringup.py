@@ -1,11 +1,15 @@
 """bringup --world flat: the whole stack walks the twin; the bag holds its pose; a speed."""
 
+import math
 import os
 import re
 import subprocess
 import sys
 
+from periwave_ros.core import analysis
+from periwave_ros.core.bag import open_bag
 from rosbags.rosbag2 import Reader
+import yaml
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -26,3 +30,41 @@ def test_bringup_walks_the_twin_and_records_its_pose(tmp_path):
         count = sum(1 for c in reader.connections if c.topic == '/mocap/pose'
                     for _ in reader.messages(connections=[c]))
     assert count > 100  # 100 Hz over a trial of ~9 s
+
+
+def test_a_protocol_on_the_twin_places_the_robot_and_takes_its_outcome_from_twin_climbed(
+        tmp_path):
+    # two climbing trials on flat ground: nothing to climb, so each outcome is 'failure',
+    # read from twin/climbed with stdin closed (a prompt would wait until the timeout); the
+    # twin is put back at the start before each trial, so both bags start at the same place
+    protocol = tmp_path / 'twin_climb.yaml'
+    protocol.write_text(yaml.safe_dump({'protocol': {
+        'name': 'twin_climb', 'experiment': 'climbing', 'cycles': 1, 'repeats': 2,
+        'outcome': 'success_failure', 'outcome_question': 'Climbed?',
+        'fixed': {'a_vert_deg': 35.0, 'delta_l': 0.01, 'phi': '3*pi/2', 'frequency': 0.15,
+                  'ramp_time': 2.0}}}))
+    done = subprocess.run(
+        [sys.executable, '-m', 'periwave_ros.bringup', '--protocol', str(protocol), '--auto',
+         '--world', 'flat', '--bag-dir', str(tmp_path / 'bags'), '--ros-args',
+         '-p', 'servo_lost_timeout:=2.0', '-p', 'packet_timeout_margin:=0.05'],
+        cwd=ROOT, capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL,
+        env=dict(os.environ, HOME=str(tmp_path)))
+    out = done.stdout + done.stderr
+    assert done.returncode == 0, out[-4000:]
+    assert 'session done: 2 completed, 0 aborted' in out, out[-4000:]
+    assert out.count('twin: the robot is back at the start') == 2, out[-4000:]
+    assert out.count('outcome from twin/climbed: failure') == 2, out[-4000:]
+    bags = sorted(p for p in (tmp_path / 'bags').iterdir() if p.is_dir())
+    assert len(bags) == 2
+    starts = []
+    for bag in bags:
+        with open_bag(bag) as reader:
+            assert reader.metadata()['trial']['outcome'] == 'failure'
+        result = analysis.analyze_bag(bag)
+        assert not result.excluded, result.excluded
+        assert result.speed is not None and math.isfinite(result.speed)
+        with open_bag(bag) as reader:
+            _, first = next(iter(reader.decoded_messages(['/mocap/pose'])))
+        starts.append((first.pose.position.x, first.pose.position.y))
+    # the first trial walked the robot away; the reset brought it back for the second
+    assert abs(starts[0][0] - starts[1][0]) < 0.01 and abs(starts[0][1] - starts[1][1]) < 0.01

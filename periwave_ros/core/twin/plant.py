@@ -137,21 +137,40 @@ class PhysicsLoop:
         self._period = servo_period
         self._niceness = niceness
         self._stop = threading.Event()
+        self._reset = threading.Event()
+        self._reset_done = threading.Event()
         self._thread: Optional[threading.Thread] = None
+
+    def reset(self, timeout: float = 5.0) -> bool:
+        """
+        Put the robot back at the start (straight, settled, climbed cleared).
+
+        What a lab does by hand between trials. Returns False if the physics did not do it
+        within ``timeout``. The cords keep the spool lengths the servos give them: between trials the gait is at
+        rest, so the robot settles into the neutral pose.
+        """
+        self._reset_done.clear()
+        self._reset.set()
+        return self._reset_done.wait(timeout)
 
     def start(self) -> 'PhysicsLoop':
         """Place the robot at the reference pose, settle it, start the thread."""
         robot = self.link.robot
         count = len(self.link.axes)
-        self.sim.reset(self._l_ref, spools=np.full(count, robot.geometry_d + self._l_ref))
-        self.sim.step(int(round(0.3 / robot.timestep)))  # settle on its legs
-        self.sim.data.time = 0.0
+        self._place(np.full(count, robot.geometry_d + self._l_ref))
         if self._niceness:
             os.nice(self._niceness)
         self._write(0.0, False)
         self._thread = threading.Thread(target=self._run, name='twin_physics', daemon=True)
         self._thread.start()
         return self
+
+    def _place(self, spools: np.ndarray) -> None:
+        """Place the robot straight at the start, settled on its legs; the clock at 0."""
+        robot = self.link.robot
+        self.sim.reset(self._l_ref, spools=spools)
+        self.sim.step(int(round(0.3 / robot.timestep)))  # settle on its legs
+        self.sim.data.time = 0.0
 
     def close(self) -> None:
         """Stop the thread."""
@@ -173,6 +192,12 @@ class PhysicsLoop:
         climbed = False
         started = time.monotonic()
         while not self._stop.is_set():
+            if self._reset.is_set():
+                self._place(spools.copy())
+                climbed, started = False, time.monotonic()
+                self._write(0.0, climbed)
+                self._reset.clear()
+                self._reset_done.set()
             copied = np.array(shared)  # a torn copy mixes two consecutive 5 ms ticks at most
             base, rate, copied_at = copied[:count], copied[count:2 * count], copied[-1]
             wall = time.monotonic() - started
