@@ -146,8 +146,8 @@ class PhysicsLoop:
         Put the robot back at the start (straight, settled, climbed cleared).
 
         What a lab does by hand between trials. Returns False if the physics did not do it
-        within ``timeout``. The cords keep the spool lengths the servos give them: between trials the gait is at
-        rest, so the robot settles into the neutral pose.
+        within ``timeout``. The cords keep the spool lengths the servos give them: between
+        trials the gait is at rest, so the robot settles into the neutral pose.
         """
         self._reset_done.clear()
         self._reset.set()
