@@ -9,16 +9,29 @@ Figures:
   process, on one core; goal >= 30x on flat ground. Also the physics alone (mj_step only),
   and step and rugose ground;
 * sweep throughput with a 2-process pool (runs/h and simulated s per wall s) on an
-  8-setting phi sweep.
+  8-setting phi sweep;
+* with ``--in-loop SECONDS``: the twin in the loop. ``bringup --world flat`` walks the whole
+  stack (gait, kinematics, bridge, recorder, the twin's bus and physics) for about SECONDS
+  of gait cycles, then ``bringup`` alone on the bare virtual bus for as long; prints the
+  twin's real-time factor over the trial (goal >= 0.99) and the bridge's cycle statistics of
+  both runs side by side (goal: within 20 % of the bare bus).
 
-Run: ``PYTHONPATH=. python benchmarks/bench_twin.py [--repeats 3]``. Print the load average
-with the figures: on a shared machine they fall with the load.
+Run: ``PYTHONPATH=. python benchmarks/bench_twin.py [--repeats 3] [--in-loop 60]``. Print
+the load average with the figures: on a shared machine they fall with the load.
 """
 
 import argparse
+import math
 import os
-import statistics
+import re
+import subprocess
+import sys
+import tempfile
 import time
+
+BRIDGE_LINE = re.compile(r'bridge cycles: (\d+), missed (\d+); cycle time median ([.0-9]+) ms, '
+                         r'p99 ([.0-9]+) ms, max ([.0-9]+) ms')
+TWIN_LINE = re.compile(r'twin: real-time factor ([.0-9]+) over ([.0-9]+) s')
 
 
 def one_run(setting):
@@ -55,12 +68,58 @@ def sweep_throughput(workers: int):
     return len(rows) / wall * 3600, sum(r['sim_time_s'] for r in rows) / wall
 
 
+def bringup_run(seconds: float, world=None) -> dict:
+    """Run bringup for about ``seconds`` of gait cycles; return its bridge and twin figures."""
+    frequency = 0.15  # bringup's brisk default
+    cycles = max(1, math.ceil(seconds * frequency))
+    with tempfile.TemporaryDirectory(prefix='bench_twin_') as bags:
+        command = [sys.executable, '-m', 'periwave_ros.bringup', '--cycles', str(cycles),
+                   '--bag-dir', bags] + (['--world', world] if world else [])
+        load = os.getloadavg()[0]
+        done = subprocess.run(command, capture_output=True, text=True,
+                              timeout=seconds * 3 + 180)
+    text = done.stdout + done.stderr
+    bridge = BRIDGE_LINE.search(text)
+    twin = TWIN_LINE.search(text)
+    if done.returncode != 0 or bridge is None:
+        raise RuntimeError(f'bringup {"--world " + world if world else ""} failed '
+                           f'(status {done.returncode}):\n{text[-3000:]}')
+    cycles_run, missed, median, p99, peak = bridge.groups()
+    return {'cycles': int(cycles_run), 'missed': int(missed), 'median_ms': float(median),
+            'p99_ms': float(p99), 'max_ms': float(peak), 'load': load,
+            'rtf': float(twin.group(1)) if twin else None,
+            'rtf_over_s': float(twin.group(2)) if twin else None,
+            'trial_s': cycles / frequency}
+
+
+def in_loop(seconds: float) -> None:
+    """Print the twin's real-time factor in the loop and the bridge beside the bare bus."""
+    twin = bringup_run(seconds, 'flat')
+    bare = bringup_run(seconds)
+    print(f'in the loop, {twin["trial_s"]:.0f} s of gait cycles at 0.15 Hz (load '
+          f'{twin["load"]:.2f} / {bare["load"]:.2f} at the starts):')
+    print(f'  twin real-time factor {twin["rtf"]:.3f} over {twin["rtf_over_s"]:.0f} s '
+          '(goal >= 0.99)')
+    for name, run in (('twin (--world flat)', twin), ('bare virtual bus', bare)):
+        print(f'  bridge on the {name:<20}: cycle median {run["median_ms"]:.2f} ms, p99 '
+              f'{run["p99_ms"]:.2f} ms, max {run["max_ms"]:.2f} ms, missed {run["missed"]} '
+              f'of {run["cycles"]}')
+    print(f'  ratio twin/bare: cycle median {twin["median_ms"] / bare["median_ms"]:.2f}, p99 '
+          f'{twin["p99_ms"] / bare["p99_ms"]:.2f} (goal: within 1.20)')
+
+
 def main() -> None:
     """Run each figure ``--repeats`` times and print medians with the load."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[1])
     parser.add_argument('--repeats', type=int, default=3)
+    parser.add_argument('--in-loop', type=float, default=0.0, metavar='SECONDS',
+                        help='only the in-the-loop figures, a trial of about SECONDS')
     args = parser.parse_args()
     print(f'load average before: {os.getloadavg()}')
+    if args.in_loop > 0.0:
+        in_loop(args.in_loop)
+        print(f'load average after: {os.getloadavg()}')
+        return
     for world in ('flat', 'step', 'rugose'):
         runs = [one_run({'world': world}) for _ in range(args.repeats)]
         loop = [r[0] for r in runs]

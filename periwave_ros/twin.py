@@ -118,10 +118,14 @@ def _make_node(link: PlantLink, ready):
                   f'{slack} slack cords, max tension {snap.tensions.max():.1f} N')
 
         def close(self) -> None:
-            """Stop the physics (idempotent)."""
+            """Stop the physics (idempotent); print its real-time factor since the start."""
             if self._loop is not None:
+                snap = link.snapshot()
                 self._loop.close()
                 self._loop = None
+                print(f'twin: real-time factor {snap.real_time_factor:.3f} over '
+                      f'{snap.wall_time:.1f} s since the start (or the last ~/reset)',
+                      file=sys.stderr, flush=True)
 
     return TwinNode()
 

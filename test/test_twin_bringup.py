@@ -6,18 +6,26 @@ import re
 import subprocess
 import sys
 
+import numpy as np
 from periwave_ros.core import analysis
 from periwave_ros.core.bag import open_bag
+from periwave_ros.core.twin import offline
+import pytest
 from rosbags.rosbag2 import Reader
 import yaml
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def test_bringup_walks_the_twin_and_records_its_pose(tmp_path):
+def test_bringup_walks_the_twin_and_agrees_with_the_offline_run(tmp_path):
+    # the same setting in the loop (bringup: gait -> kinematics -> bridge -> Protocol 2.0 ->
+    # the twin's axes, in real time) and offline (core gait, kinematics and servo model, no
+    # ROS): speed over whole cycles within 10 % (measured: -0.100 vs -0.097 BL/cyc, 3 %)
+    cycles = 2
     done = subprocess.run(
-        [sys.executable, '-m', 'periwave_ros.bringup', '--world', 'flat', '--cycles', '1',
-         '--bag-dir', str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=240)
+        [sys.executable, '-m', 'periwave_ros.bringup', '--world', 'flat', '--cycles',
+         str(cycles), '--bag-dir', str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+        timeout=240)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     speed = re.search(r'/mocap/pose: the body moved ([-+.0-9]+) m .*: ([-+.0-9]+) BL/cyc',
                       done.stdout)
@@ -29,7 +37,20 @@ def test_bringup_walks_the_twin_and_records_its_pose(tmp_path):
         assert topics.get('/mocap/pose') == 'geometry_msgs/msg/PoseStamped'
         count = sum(1 for c in reader.connections if c.topic == '/mocap/pose'
                     for _ in reader.messages(connections=[c]))
-    assert count > 100  # 100 Hz over a trial of ~9 s
+    assert count > 100 * cycles / 0.15  # 100 Hz over the cycles (and the ramps)
+    in_loop = analysis.analyze_bag(bags[0])
+    assert not in_loop.excluded and in_loop.motion.cycles_counted == cycles
+    setting = offline.default_setting()
+    setting.update(cycles=cycles, a_vert_deg=35.0, phi=3 * math.pi / 2, delta_l=0.01,
+                   frequency=0.15, ramp_time=2.0)  # bringup's defaults
+    row = offline.run_setting(setting)
+    bounds = row['cycle_boundaries'][:cycles + 1]
+    heading = np.array([math.cos(row['start_heading']), math.sin(row['start_heading'])])
+    along = np.array([[x, y] for _, x, y in bounds]) @ heading
+    offline_speed = (along[-1] - along[0]) / cycles / row['body_length_m']
+    assert abs(offline_speed) > 0.02  # a gait that moves, or the ratio means nothing
+    assert in_loop.speed == pytest.approx(offline_speed, rel=0.10), (in_loop.speed,
+                                                                     offline_speed)
 
 
 def test_a_protocol_on_the_twin_places_the_robot_and_takes_its_outcome_from_twin_climbed(
