@@ -7,7 +7,7 @@ gait_generator:
     a_vert_deg: 35.0  # [deg] [0, 90]
     delta_l: 0.01  # [m] [0, 0.05]
     l_ext: 0.015  # [m] [0, 0.1]
-    k: 1.0  # [0, 4]
+    k: 1.0  # [-4, 4]
     frequency: 0.025330295910584444  # [Hz] [0, 2]
     cycles: 0  # [0, 1e+06]
     autostart: false  # read-only

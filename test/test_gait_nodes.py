@@ -185,6 +185,7 @@ def test_motor_states_become_joint_states_through_the_inverse(rig):
     ('frequency', 0.1, 0.1),
     ('cycles', 3, 3),
     ('apply_at_cycle_boundary', True, True),
+    ('k', -1.0, -1.0),                # the reverse wave (tail to head)
 ])
 def test_set_parameters_service_accepts_good_values(rig, name, value, expected):
     r = rig()
@@ -198,6 +199,7 @@ def test_set_parameters_service_accepts_good_values(rig, name, value, expected):
     ('a_vert_deg', 95.0, ['a_vert_deg', '95', 'Max: 90']),
     ('a_vert_deg', -5, ['a_vert_deg', '-5', 'Min: 0']),
     ('phi', 7.0, ['phi', '7', 'Max: 6.28']),
+    ('k', -4.5, ['k', '-4.5', 'Min: -4']),
     # infeasible combinations: the on-set check names the bound the wave would break
     ('frequency', 0.5, ['frequency = 0.5', 'max_pulley_speed = 4.775 rad/s']),
     ('delta_l', 0.015, ['delta_l = 0.015', 'joint_length_min = 0.005 m']),

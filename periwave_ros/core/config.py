@@ -54,8 +54,11 @@ GAIT_SPECS = (
     P.ParamSpec('l_ext', P.FLOAT, L_EXT_DEFAULT,
                 'Joint length l_ext of Eq. 2: the length l swings about (l = l_ext +- delta_l).',
                 'm', minimum=0.0, maximum=0.1),
-    P.ParamSpec('k', P.FLOAT, 1.0, 'Spatial frequency k of both waves (waves per body).', '',
-                minimum=0.0, maximum=4.0),
+    P.ParamSpec('k', P.FLOAT, 1.0,
+                'Spatial frequency k of both waves (waves per body). Eq. 1 as printed (k > 0) '
+                'runs the waves from head to tail; k < 0 runs them from tail to head (the '
+                'reverse wave; the twin walks toward the head with it).', '',
+                minimum=-4.0, maximum=4.0),
     P.ParamSpec('frequency', P.FLOAT, PAPER_FREQUENCY,
                 "Temporal frequency; omega = 2 pi frequency. Default: the paper's omega = "
                 '1/(2 pi) rad/s read literally, 1/(4 pi^2) = 0.0253 Hz.', 'Hz',
