@@ -3,9 +3,10 @@ bringup: the main job. The whole stack in one process, a trial of N cycles, a su
 
 By default it starts a virtual Protocol 2.0 servo bus (8 axes, four 2XL430-W250T units, wire
 pacing at 1 Mbps, in a process of its own), or uses a real U2D2 port with ``--port``. It runs
-``gait_generator``, ``cable_kinematics``, ``dynamixel_bridge`` and ``bag_recorder`` on one
-executor (``--layout`` offers others: see :func:`spin_stack`), calibrates the virtual robot at
-its power-up pose, enables
+``gait_generator``, ``cable_kinematics`` and ``dynamixel_bridge`` on one executor
+(``--layout`` offers others: see :func:`spin_stack`) and ``bag_recorder`` in a process of its
+own (as ``ros2 bag record`` would be), calibrates the virtual robot at its power-up pose,
+enables
 torque through the bridge's own service, walks the gait for ``--cycles`` cycles through
 ``/gait_generator/start``, waits for the ``finished`` state (neutral pose), turns torque
 off, closes the bag and prints: cycles run, per-joint tracking error (``joint_states`` against
@@ -39,7 +40,6 @@ from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 from periwave_ros import trial_runner
-from periwave_ros.bag_recorder import BagRecorder
 from periwave_ros.cable_kinematics import CableKinematicsNode
 from periwave_ros.core import config
 from periwave_ros.core import control_table as ct
@@ -51,6 +51,7 @@ from periwave_ros.core.tracking import TrackingStats
 from periwave_ros.dynamixel_bridge import BridgeStartupError, DynamixelBridgeNode
 from periwave_ros.gait_generator import GaitGeneratorNode
 from periwave_ros.qos import LATCHED
+from periwave_ros.ros_graph import unrecorded
 from periwave_ros.ros_main import call_service, STARTUP_ERRORS, StopSignals
 import rclpy
 from rclpy.context import Context
@@ -371,8 +372,12 @@ def check_domain(monitor: TrialMonitor, *, allow: bool,
         if found and first_seen is None:
             first_seen = now
         # the rest of the other stack, and the node names, follow its first endpoint by a
-        # moment: listen a little longer, to say all that is there
-        settled = now - first_seen > SETTLE_S if found else False
+        # moment: listen a little longer, to say all that is there (until the whole wait when
+        # only a recorder or a player is seen: its stack's motor path is another participant)
+        text = '; '.join(found)
+        motor_path = any(name in text for name in MOTOR_PATH_NODES + MOTOR_PATH_TOPICS)
+        settled = (now - first_seen > SETTLE_S and (motor_path or now >= deadline)
+                   if found else False)
         if settled and (UNKNOWN_TEXT not in '; '.join(found) or now - first_seen > NAMES_WAIT_S):
             text = f'another periwave stack is in ROS_DOMAIN_ID {domain}: ' + '; '.join(found)
             if not allow:
@@ -424,6 +429,7 @@ LAYOUTS = ('single', 'bridge_alone', 'motor_path')
 GAIT_LEAD_S = 0.0025
 SWITCH_INTERVAL_S = 0.001  # GIL hand-over between the executor threads (Python's default 5 ms)
 SPIN_POLL_S = 0.1  # an idle executor thread looks at its stop flag this often
+RECORDER_CALL_S = 30.0  # the recorder process starts (imports, DDS) within this, loaded
 
 
 class Spinners:
@@ -543,7 +549,8 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
     bus = None
     nodes = []
     spinners = Spinners(context)
-    bridge = recorder = None
+    bridge = None
+    recorder = None  # bringup's own recorder node: none, it records in a process of its own
     bag_path = None
     scratch = None
     status = 1
@@ -580,23 +587,22 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
                                            value=os.path.join(scratch, 'calibration.yaml')))
         bridge = DynamixelBridgeNode(context=context, parameter_overrides=bridge_params)
         nodes.append(bridge)
-        if protocol is not None:
-            # a bag per trial, opened with torque on: the recorder's start (a subscription
-            # per topic) must not stall this process's threads, so it runs in its own
+        if protocol is not None or not args.no_record:
+            # the recorder runs in a process of its own, as rosbag2 would: its start (a
+            # subscription per topic) and every message it records (the pose at the mocap
+            # rate, the twin's topics) then cost this process's threads, the bridge's control
+            # thread among them, nothing
             recorder_process = trial_runner.start_recorder_process(args.bag_dir, ros_args)
-        elif not args.no_record:
-            recorder = BagRecorder(context=context, parameter_overrides=[
-                Parameter('output_dir', value=args.bag_dir)])
-            nodes.append(recorder)
         bridge.start()  # opens the port, pings, aligns goals; raises BridgeStartupError
         spin_stack(spinners, gait=gait, kinematics=kinematics, bridge=bridge,
                    recorder=recorder, layout=args.layout)
         if not args.allow_shared_domain:
             monitor.watch_domain({monitor.qualified(name): 1 for name in MOTOR_PATH_NODES},
                                  {monitor.resolve_topic_name(t): 1 for t in MOTOR_PATH_TOPICS})
-        if recorder is not None:
-            bag_path = recorder.start_recording()
+        if recorder_process is not None and protocol is None:
+            bag_path = recorder_call(monitor, 'start')
             print(f'recording to {bag_path}')
+            wait_recorded(monitor)
 
         wait_for(lambda: monitor.bridge_state is not None
                  and monitor.bridge_state != 'starting', 10,
@@ -648,8 +654,8 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
         wait_for(lambda: False, 0.3, '', quiet=True)  # the last samples, at the neutral pose
         confirmed, torque_text = torque_off(monitor)
         print(f'torque off: {torque_text}')
-        if recorder is not None:
-            bag_path = recorder.stop_recording()
+        if recorder_process is not None:
+            bag_path = recorder_call(monitor, 'stop')
         status = 0 if confirmed else 1
         print_summary(monitor, bridge, bag_path, args)
         if monitor.cycles < args.cycles:
@@ -683,8 +689,6 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
         spinners.shutdown(timeout_s=2.0)
         if bridge is not None:
             bridge.close()  # torque off first, port released (idempotent)
-        if recorder is not None:
-            recorder.close()  # never raises; writes metadata.yaml
         if recorder_process is not None:
             trial_runner.stop_recorder_process(recorder_process)  # closes its bag cleanly
         if scratch is not None:
@@ -696,7 +700,7 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
             stop_virtual_servos(bus)
     if interrupted is not None:
         print(f'interrupted by {interrupted}: {torque_text}; '
-              + bag_text(recorder, bag_path), file=sys.stderr)
+              + bag_text(bag_path), file=sys.stderr)
     return status
 
 
@@ -712,9 +716,29 @@ def torque_off(monitor: TrialMonitor) -> Tuple[bool, str]:
     return False, f'torque off not confirmed: {reply.message}'
 
 
-def bag_text(recorder, bag_path) -> str:
+def wait_recorded(monitor: TrialMonitor, timeout: float = RECORDER_CALL_S) -> None:
+    """Wait until the recorder subscribes to the motor path and the pose; warn if it does not."""
+    topics = [monitor.resolve_topic_name(t) for t in MOTOR_PATH_TOPICS + (DEFAULT_MOCAP_TOPIC,)]
+    wait_for(lambda: not unrecorded(monitor, topics), timeout, '', quiet=True)
+    missing = unrecorded(monitor, topics)
+    if missing:
+        print(f'[WARN] the recorder has not subscribed to {", ".join(missing)} within '
+              f'{timeout:g} s: the start of the trial may be missing from the bag',
+              file=sys.stderr)
+
+
+def recorder_call(monitor: TrialMonitor, what: str) -> str:
+    """Start or stop the recorder process's bag; return the bag's path."""
+    reply = monitor.call(Trigger, f'/bag_recorder/{what}', Trigger.Request(),
+                         timeout=RECORDER_CALL_S)
+    if not reply.success:
+        raise TrialError(f'the recorder cannot {what} a bag: {reply.message}')
+    return reply.message
+
+
+def bag_text(bag_path) -> str:
     """Say whether the trial's bag was closed with its metadata."""
-    if recorder is None or bag_path is None:
+    if bag_path is None:
         return 'no bag'
     if os.path.exists(os.path.join(str(bag_path), 'metadata.yaml')):
         return f'bag closed: {bag_path}'

@@ -33,6 +33,7 @@ from geometry_msgs.msg import PoseStamped
 from periwave_ros.core import protocol as proto
 from periwave_ros.core.bag import BagError, open_bag, TRIAL_METADATA_NAME
 from periwave_ros.qos import LATCHED
+from periwave_ros.ros_graph import unrecorded
 from periwave_ros.ros_main import call_service, StopSignals
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.srv import GetParameters, SetParameters, SetParametersAtomically
@@ -432,11 +433,8 @@ class TrialSession:
         recorder = self.options.recorder_node.rstrip('/').rsplit('/', 1)[-1]
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            if not node.get_publishers_info_by_topic(topic):
-                return  # nothing to record (warned before the gate)
-            if any(info.node_name == recorder
-                   for info in node.get_subscriptions_info_by_topic(topic)):
-                return
+            if not unrecorded(node, [topic], recorder):
+                return  # recorded, or nothing to record (warned before the gate)
             self._tick(0.05)
         self.out(f'[WARN] {self.options.recorder_node} has not subscribed to {topic} within '
                  f'{timeout:g} s: the start of this trial may lack poses')

@@ -342,6 +342,25 @@ def test_cycle_stats_count_late_cycles():
     assert stats.missed == 2 and stats.summary()['cycle_max_ms'] == pytest.approx(20.0)
 
 
+@pytest.mark.parametrize('goal_at, busy, expected', [
+    # period 10 ms; the target is the middle of the idle part: (busy + period) / 2 after start
+    (0.0070, 0.004, 0.0),        # already there
+    (0.0050, 0.004, -0.0005),    # 2 ms early in the cycle: move the next deadline 0.5 ms earlier
+    (0.0010, 0.004, +0.0005),    # 6 ms early is 4 ms late: the shorter way, at most 5 %
+    (0.0080, 0.004, +0.00025),   # 1 ms late: a quarter of it
+    (0.0115, 0.004, +0.0005),    # after the period: wraps (4.5 ms late), at most 5 %
+    (None, 0.004, 0.0),          # no goal in the cycle (a stopped or slower publisher)
+])
+def test_goal_phase_steers_goals_into_the_idle_part_of_the_period(goal_at, busy, expected):
+    phase = bl.GoalPhase()
+    assert phase.shift(0.0, 0.01, busy) == 0.0  # the first cycle: nothing seen yet
+    phase.goal_arrived(-0.001)  # before the cycle started: not this cycle's goal
+    if goal_at is not None:
+        phase.goal_arrived(goal_at)
+        phase.goal_arrived(goal_at + 0.0005)  # the first goal of the cycle counts
+    assert phase.shift(0.01, 0.01, busy) == pytest.approx(expected, abs=1e-12)
+
+
 def test_motor_diagnostic_decodes_errors():
     status = bl.MotorStatus(bl.Motor('motor2', 2, -1, 1), servo_ticks=2048,
                             hardware_error=0b100100, temperature_c=65, voltage_v=11.0)
