@@ -353,6 +353,8 @@ class DynamixelBridgeNode(LifecycleNode):
 
     def _write_arrived_goals(self) -> None:
         """Write the goals that just arrived (between cycles, under the node lock)."""
+        if self._profile_pending or not self._watchdog_armed:
+            return  # the next cycle writes the profiles and arms the watchdog first
         with self._core_lock:
             if self._core.state not in (bl.BridgeState.RUNNING, bl.BridgeState.HOLDING):
                 return

@@ -681,6 +681,26 @@ def test_a_goal_is_written_when_it_arrives_not_at_the_next_cycle(rig):
     assert made.node.stats.cycles <= 8  # still one cycle a second
 
 
+def test_a_new_profile_reaches_the_servos_before_a_goal_written_on_arrival(rig):
+    made = rig(torque_policy='on_start', control_rate=1.0, bus_watchdog=0.0,
+               command_timeout=5.0)
+    made.stream([0.0] * 8, 0.3)
+    made.wait_state('running')
+    count = len(made.states)
+    made.h.spin_until(lambda: len(made.states) > count, 5, 'a control cycle')
+    written = []
+    made.bus.add_write_listener(lambda wall, dxl_id, address, data: written.append(address))
+    results = made.h.set_params('dynamixel_bridge', profile_velocity=2.0)
+    assert results[0].successful, results[0].reason
+    made.send([0.2] * 8)
+    made.h.spin_until(lambda: made.registers(ct.GOAL_POSITION, ids=[1]) == [
+        ticks(made, 'motor1', 0.2)], 5, 'the goal on the bus')
+    assert ct.PROFILE_VELOCITY.address in written, written
+    # the cycle writes the new profile first; the goal does not jump ahead of it
+    assert written.index(ct.PROFILE_VELOCITY.address) < written.index(
+        ct.GOAL_POSITION.address), written
+
+
 def test_one_sync_write_and_one_sync_read_per_cycle(rig):
     made = rig(torque_policy='on_start', diagnostics_period=60.0)
     made.stream([0.1] * 8, 0.3)
