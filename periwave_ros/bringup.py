@@ -49,7 +49,7 @@ from periwave_ros.core.params import check_value, ParamError
 from periwave_ros.core.recording import DEFAULT_MOCAP_TOPIC
 from periwave_ros.core.tracking import TrackingStats
 from periwave_ros.dynamixel_bridge import BridgeStartupError, DynamixelBridgeNode
-from periwave_ros.gait_generator import GaitGeneratorNode
+from periwave_ros.gait_generator import DuplicateNodeError, GaitGeneratorNode
 from periwave_ros.qos import LATCHED
 from periwave_ros.ros_graph import unrecorded
 from periwave_ros.ros_main import call_service, STARTUP_ERRORS, StopSignals
@@ -365,20 +365,23 @@ def check_domain(monitor: TrialMonitor, *, allow: bool,
     topics = {monitor.resolve_topic_name(topic): 0 for topic in MOTOR_PATH_TOPICS}
     domain = monitor.context.get_domain_id()
     deadline = time.monotonic() + wait_s
-    first_seen = None
+    first_seen = motor_seen = None
     while True:
         found = other_stack(*monitor.graph(), watched, topics)
         now = time.monotonic()
+        text = '; '.join(found)
         if found and first_seen is None:
             first_seen = now
+        if motor_seen is None and any(n in text for n in MOTOR_PATH_NODES + MOTOR_PATH_TOPICS):
+            motor_seen = now
         # the rest of the other stack, and the node names, follow its first endpoint by a
-        # moment: listen a little longer, to say all that is there (until the whole wait when
-        # only a recorder or a player is seen: its stack's motor path is another participant)
-        text = '; '.join(found)
-        motor_path = any(name in text for name in MOTOR_PATH_NODES + MOTOR_PATH_TOPICS)
-        settled = (now - first_seen > SETTLE_S and (motor_path or now >= deadline)
-                   if found else False)
-        if settled and (UNKNOWN_TEXT not in '; '.join(found) or now - first_seen > NAMES_WAIT_S):
+        # moment: listen a little longer, to say all that is there. A recorder or a player
+        # alone may be the first seen of a stack whose motor path is another participant:
+        # then listen on, and count the moment from the motor path's first endpoint
+        since = now - (motor_seen if motor_seen is not None else first_seen or now)
+        settled = bool(found) and (motor_seen is not None or now >= deadline) \
+            and since > SETTLE_S
+        if settled and (UNKNOWN_TEXT not in text or since > NAMES_WAIT_S):
             text = f'another periwave stack is in ROS_DOMAIN_ID {domain}: ' + '; '.join(found)
             if not allow:
                 raise DomainError(
@@ -669,7 +672,7 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
     except BridgeStartupError as error:
         print(f'[FATAL] the bridge cannot start: {error}', file=sys.stderr)
         status = 2
-    except STARTUP_ERRORS as error:
+    except STARTUP_ERRORS + (DuplicateNodeError,) as error:
         print(f'[FATAL] {error}', file=sys.stderr)
         status = 2
     except (BagError, OSError) as error:

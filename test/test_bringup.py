@@ -44,16 +44,21 @@ def start_bringup(tmp_path, *extra, env=None, **popen):
 
 
 def read_until(process, prefix, timeout=60.0):
-    """Read output lines until one starts with ``prefix``; return the lines read."""
+    """
+    Read output lines until one holds ``prefix``; return the lines read.
+
+    Holds, not starts with: the virtual bus's stderr shares the pipe, and a print writes its
+    text and its newline separately, so another process's line can land between them.
+    """
     lines = []
     deadline = time.monotonic() + timeout
     for line in process.stdout:
         lines.append(line)
-        if line.startswith(prefix):
+        if prefix in line:
             return lines
         if time.monotonic() > deadline:
             break
-    raise AssertionError(f'no line starting with {prefix!r}:\n' + ''.join(lines)[-3000:])
+    raise AssertionError(f'no line with {prefix!r}:\n' + ''.join(lines)[-3000:])
 
 
 def marked_processes(mark):
@@ -284,8 +289,11 @@ def test_a_standalone_gait_generator_is_found_and_the_opt_in_starts_anyway(tmp_p
         shared = start_bringup(tmp_path, '--no-record', '--allow-shared-domain', env=env)
         lines = read_until(shared, 'virtual servo bus')
         assert any('--allow-shared-domain: starting anyway' in line for line in lines), lines
-        shared.send_signal(signal.SIGINT)
-        shared.communicate(timeout=30)
+        # bringup's own gait then refuses to run beside the other one: one line, no traceback
+        rest, _ = shared.communicate(timeout=60)
+        assert shared.returncode == 2, ''.join(lines) + rest
+        assert 'Traceback' not in rest, rest[-3000:]
+        assert '[FATAL] another node named /gait_generator is already running' in rest, rest
     finally:
         for process in (gait,) + ((shared,) if 'shared' in locals() else ()):
             process.send_signal(signal.SIGINT)
