@@ -758,7 +758,7 @@ def test_a_lying_metadata_yaml_is_reported_and_repaired(tmp_path, lie, capsys):
 
 
 def test_memory_per_chunk_stays_small(tmp_path):
-    """A chunk every 50 ms for hours: the writer keeps ~90 bytes per chunk, not an object."""
+    """A chunk every 50 ms for hours: past ~40 s the chunk indexes wait on disk, not in RAM."""
     import gc
     import tracemalloc
     writer = BagWriter(tmp_path / 'long', flush_period_s=1000.0)
@@ -782,7 +782,9 @@ def test_memory_per_chunk_stays_small(tmp_path):
     finally:
         tracemalloc.stop()
     writer.close()
-    assert grown / 2000 < 200, f'{grown / 2000:.0f} bytes per chunk'
+    # 2000 chunks of ~90-byte indexes: 180 kB, far past the 64 kB kept in memory (~90 bytes a
+    # chunk when they all stayed in memory, ~630 as the Writer's own objects)
+    assert grown / 2000 < 20, f'{grown / 2000:.0f} bytes per chunk'
     with RosbagsReader(tmp_path / 'long') as rb:      # the packed indexes make a valid summary
         assert rb.message_count == 2100 * 5
     with open(tmp_path / 'long' / 'long_0.mcap', 'rb') as handle:

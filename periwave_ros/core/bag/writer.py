@@ -40,6 +40,7 @@ import logging
 from operator import itemgetter
 from pathlib import Path
 import re
+import tempfile
 import threading
 import time
 from typing import Any, BinaryIO
@@ -172,14 +173,17 @@ class _PackedChunkIndexes:
     The Writer keeps one ChunkIndex object per chunk until ``finish`` writes them into the
     summary: about 630 bytes each, and the recorder closes a chunk every 50 ms, so a recording
     grew by 45 MB an hour whatever its message rate. Serialized, an index takes the ~90 bytes
-    it will take in the file. ``finish`` iterates the list and calls ``write(builder)`` on each
-    item: here one item writes them all.
+    it will take in the file, and beyond the first ``SPILL_BYTES`` (about 40 s of chunks) they
+    wait in a temporary file, not in memory: the recorder's memory stays flat over hours (6 MB
+    an hour otherwise). ``finish`` iterates the list and calls ``write(builder)`` on each item:
+    here one item writes them all.
     """
 
     ATTRIBUTE = '_Writer__chunk_indices'   # mcap 1.6.0 (pinned in requirements.txt)
+    SPILL_BYTES = 64 * 1024
 
     def __init__(self):
-        self._data = bytearray()
+        self._data = tempfile.SpooledTemporaryFile(max_size=self.SPILL_BYTES)
         self._count = 0
 
     @classmethod
@@ -193,7 +197,7 @@ class _PackedChunkIndexes:
     def append(self, index) -> None:
         builder = RecordBuilder()
         index.write(builder)
-        self._data += builder.end()
+        self._data.write(builder.end())
         self._count += 1
 
     def __len__(self) -> int:
@@ -204,7 +208,9 @@ class _PackedChunkIndexes:
             yield self
 
     def write(self, builder: RecordBuilder) -> None:
-        builder.write(bytes(self._data))
+        self._data.seek(0)
+        builder.write(self._data.read())
+        self._data.close()
 
 
 def _bare_ending() -> bytes:
