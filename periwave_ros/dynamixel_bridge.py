@@ -642,8 +642,9 @@ class DynamixelBridgeNode(LifecycleNode):
             log.warning(f'goal jump: {self._core.catch_up_text()}; the written goals catch up '
                         f'at goal_catch_up_speed {self._params.values.goal_catch_up_speed:g} '
                         'rad/s')
-        elif catching and self._every('catching up', THROTTLE_S):
-            log.info(f'catching up: {self._core.catch_up_text()}')
+        elif catching:
+            if self._every('catching up', THROTTLE_S):
+                log.info(f'catching up: {self._core.catch_up_text()}')
         elif self._catching_up:
             log.info('caught up: goals pass through unchanged')
         self._catching_up = catching

@@ -29,6 +29,7 @@ import rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rcl_interfaces.msg import Log
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
@@ -753,6 +754,7 @@ def test_goals_far_from_the_present_position_are_caught_up_with(rig, claimed_vel
             writes.append((wall, dxl_id, ct.decode(ct.GOAL_POSITION, bytes(data[:4]))))
 
     made.bus.add_write_listener(on_write)
+    logs = made.h.collect(Log, '/rosout')
     goal = [3.0 - 0.1 * i for i in range(8)]  # about 3 rad away: a jump
     target = [ticks(made, n, a) for n, a in zip(NAMES, goal)]
     deadline = time.monotonic() + 20.0
@@ -762,6 +764,9 @@ def test_goals_far_from_the_present_position_are_caught_up_with(rig, claimed_vel
     assert made.registers(ct.GOAL_POSITION) == target, 'never reached the goal'
     _, values = made.diagnostic('bus')
     assert values['catching_up'] == 'none'
+    # one 'caught up' line, at the end (a throttled 'catching up' fell through to it before)
+    caught = [m.msg for m in logs if m.name == 'dynamixel_bridge' and 'caught up' in m.msg]
+    assert len(caught) <= 1, caught
     first = {}
     for wall, dxl_id, value in writes:
         if value == start[dxl_id - 1]:

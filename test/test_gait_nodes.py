@@ -543,9 +543,12 @@ def test_start_after_an_emergency_stop_is_refused_until_torque_is_back(bridge_ri
     r.h.spin_for(1.0)  # the bridge lives on in estop: that is no silence
     again = r.h.call(Trigger, '/gait_generator/start', Trigger.Request())
     assert "bridge_state is 'estop'" in again.message
+    seen = len(r.bridge_state)
     reply = r.h.call(SetBool, '/dynamixel_bridge/enable_torque', SetBool.Request(data=True))
     assert reply.success, reply.message
-    r.wait(lambda: r.bridge_state[-1].data == 'holding', 10, 'holding')
+    # holding, then running at once: the paused gait's goals are fresh, and written on arrival
+    r.wait(lambda: {'holding', 'running'} & {m.data for m in r.bridge_state[seen:]}, 10,
+           'holding')
     r.h.spin_for(0.2)
     assert r.h.call(Trigger, '/gait_generator/start', Trigger.Request()).success
 
