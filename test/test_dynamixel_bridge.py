@@ -25,11 +25,11 @@ from periwave_ros.core.dxl_bus import DxlBus, ServoState
 from periwave_ros.core.virtual_bus import VirtualBus
 from periwave_ros.dynamixel_bridge import BridgeStartupError, DynamixelBridgeNode
 import pytest
+from rcl_interfaces.msg import Log
 import rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from rcl_interfaces.msg import Log
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
