@@ -56,6 +56,10 @@ class Harness:
         client = self.probe.create_client(srv_type, name)
         try:
             self.spin_until(client.service_is_ready, timeout, f'service {name}')
+            # ready means the server's request reader matched this client; its response
+            # writer may match this client's reader a moment later, and a response sent before
+            # that is lost (a DDS race of new clients, seen once in CI under load)
+            self.spin_for(0.2)
             future = client.call_async(request)
             self.spin_until(future.done, timeout, f'response of {name}')
             return future.result()
