@@ -553,7 +553,6 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
     nodes = []
     spinners = Spinners(context)
     bridge = None
-    recorder = None  # bringup's own recorder node: none, it records in a process of its own
     bag_path = None
     scratch = None
     status = 1
@@ -598,7 +597,7 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
             recorder_process = trial_runner.start_recorder_process(args.bag_dir, ros_args)
         bridge.start()  # opens the port, pings, aligns goals; raises BridgeStartupError
         spin_stack(spinners, gait=gait, kinematics=kinematics, bridge=bridge,
-                   recorder=recorder, layout=args.layout)
+                   recorder=None, layout=args.layout)  # it records in its own process
         if not args.allow_shared_domain:
             monitor.watch_domain({monitor.qualified(name): 1 for name in MOTOR_PATH_NODES},
                                  {monitor.resolve_topic_name(t): 1 for t in MOTOR_PATH_TOPICS})

@@ -117,7 +117,6 @@ class DynamixelBridgeNode(LifecycleNode):
         self._goals_arrived = threading.Event()
         self._early_goals: Optional[Dict[int, int]] = None
         self._phase = bl.GoalPhase()  # steers the cycle so that goals meet an idle bus
-        self.early_writes = 0  # goal writes made on arrival, between cycles (benchmarks)
         self._cycle_error: Optional[BaseException] = None
         self._cycle_failed = self.create_guard_condition(self._raise_cycle_error)
         self._period = 1.0 / self._params.values.control_rate
@@ -368,7 +367,6 @@ class DynamixelBridgeNode(LifecycleNode):
             self._on_bus_error(error)
             return
         self._early_goals = goals
-        self.early_writes += 1
 
     def _raise_cycle_error(self) -> None:
         if self._cycle_error is not None:
