@@ -173,7 +173,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     except ValueError as error:
         print(f'twin: {error}', file=sys.stderr)
         return 2
-    stop = stop_on_signals('twin', args.parent_pid)  # a threading.Event, set by the handler
+    stop = stop_on_signals('twin', args.parent_pid)  # raised by SIGINT and SIGTERM
     if stop is None:
         return 1
     context = multiprocessing.get_context('spawn')  # the child runs rclpy: no fork

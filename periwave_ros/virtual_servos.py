@@ -16,9 +16,9 @@ import argparse
 import ctypes
 import ctypes.util
 import os
+import select
 import signal
 import sys
-import threading
 from typing import List, Optional
 
 from periwave_ros.core import control_table as ct
@@ -100,20 +100,61 @@ def exit_with_parent(parent_pid: int) -> bool:
     return parent_alive(parent_pid)
 
 
-def stop_on_signals(prog: str, parent_pid: Optional[int]) -> Optional[threading.Event]:
+class SignalStop:
     """
-    Return an event that SIGINT and SIGTERM set (the bus then closes cleanly).
+    A stop flag that SIGINT and SIGTERM raise; ``wait`` and ``is_set`` as on an Event.
+
+    Not a ``threading.Event``: Python runs a handler in the main thread between two bytecodes,
+    and ``Event.set`` takes the lock that ``Event.wait`` holds around its check, so a signal
+    handled there deadlocks the process (a bus orphaned by a SIGKILLed bringup once slept
+    on it for good). The handler here only stores a flag and writes a byte to a pipe, which
+    also is the signal wake-up fd: a signal that lands on another thread wakes ``wait`` too.
+    """
+
+    def __init__(self):
+        self._read_fd, self._write_fd = os.pipe()
+        for fd in (self._read_fd, self._write_fd):
+            os.set_blocking(fd, False)
+        self._raised = False
+
+    def install(self) -> 'SignalStop':
+        """Handle SIGINT and SIGTERM from now on (main thread only); return self."""
+        signal.signal(signal.SIGINT, self.raise_stop)
+        signal.signal(signal.SIGTERM, self.raise_stop)
+        signal.set_wakeup_fd(self._write_fd, warn_on_full_buffer=False)
+        return self
+
+    def raise_stop(self, signum=None, frame=None) -> None:
+        """Raise the flag (safe in a signal handler: no lock)."""
+        self._raised = True
+        try:
+            os.write(self._write_fd, b'\0')
+        except OSError:  # the pipe is full: a wake-up is pending already
+            pass
+
+    def is_set(self) -> bool:
+        """Tell whether a stop was raised."""
+        return self._raised
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for a stop; return :meth:`is_set`."""
+        if not self._raised:
+            select.select([self._read_fd], [], [], timeout_s)
+            try:
+                os.read(self._read_fd, 64)
+            except OSError:  # nothing there: the timeout passed
+                pass
+        return self._raised
+
+
+def stop_on_signals(prog: str, parent_pid: Optional[int]) -> Optional[SignalStop]:
+    """
+    Return a stop flag that SIGINT and SIGTERM raise (the bus then closes cleanly).
 
     With ``parent_pid``, the process also gets SIGTERM when that parent dies; None (said on
     stderr) if it is gone already.
     """
-    stop = threading.Event()
-
-    def _on_signal(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
+    stop = SignalStop().install()
     if parent_pid is not None and not exit_with_parent(parent_pid):
         print(f'{prog}: parent {parent_pid} is gone', file=sys.stderr)
         return None

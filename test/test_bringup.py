@@ -195,8 +195,8 @@ def test_sigkill_of_bringup_takes_the_virtual_bus_with_it(tmp_path):
         assert left == [], f'orphaned after SIGKILL of bringup: {describe(left)}'
     finally:
         process.kill()
+        kill_marked(mark)  # first: an orphan would hold the output pipe open
         process.communicate(timeout=10)
-        kill_marked(mark)
 
 
 # -- SIGINT and SIGTERM end every node executable cleanly ---------------------------------------

@@ -1071,3 +1071,41 @@ def test_a_subclassed_axis_drives_the_motion():
         assert frozen.axis(1).register(ct.PRESENT_POSITION) == start
         assert isinstance(frozen.axis(2), Frozen)
         port.closePort()
+
+
+STOP_LOOP = """
+import os, signal, threading, time
+from periwave_ros.virtual_servos import stop_on_signals
+stop = stop_on_signals('probe', None)
+threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGTERM)).start()
+while not stop.wait(0.0):  # the main thread spends its time in wait, as the bus does
+    pass
+print('stopped', flush=True)
+"""
+
+
+def test_a_stop_signal_during_the_wait_of_the_bus_loop_stops_it():
+    """
+    SIGTERM handled inside ``stop.wait`` must stop the loop, not deadlock it.
+
+    With a ``threading.Event`` the handler's ``set`` waited for the lock ``wait`` held: 6 of
+    10 of these probes slept for good (a bus orphaned by a SIGKILLed bringup, in CI). Eight
+    at once: a pass by luck before the fix is under 0.1 %.
+    """
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    probes = [subprocess.Popen([sys.executable, '-c', STOP_LOOP], stdout=subprocess.PIPE,
+                               text=True, env=env) for _ in range(8)]
+    outputs = []
+    deadline = time.monotonic() + 20.0  # one for all: a deadlocked probe costs no more
+    try:
+        for probe in probes:
+            try:
+                left_s = max(0.1, deadline - time.monotonic())
+                outputs.append(probe.communicate(timeout=left_s)[0].strip())
+            except subprocess.TimeoutExpired:
+                outputs.append('still running after SIGTERM')
+    finally:
+        for probe in probes:
+            probe.kill()
+            probe.wait()
+    assert outputs == ['stopped'] * 8
