@@ -34,6 +34,7 @@ from periwave_ros.core.dxl_bus import DxlBus, DxlError, ftdi_latency_ms, sync_cy
 from periwave_ros.qos import LATCHED
 from periwave_ros.ros_main import run_node
 from periwave_ros.ros_params import NodeParameters
+from periwave_ros.thread_intake import ThreadIntake
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
@@ -99,8 +100,10 @@ class DynamixelBridgeNode(LifecycleNode):
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._state_pub = self.create_publisher(String, 'bridge_state', LATCHED)
         self._matched_goal_publishers = 0
-        self.create_subscription(
-            JointState, 'motor_goals', self._on_goals, 10,
+        # taken by the control thread while it runs (no executor wake-up per goal), by the
+        # executor's callback otherwise
+        self._goal_intake = ThreadIntake(
+            self, JointState, 'motor_goals', self._on_goals, 10,
             event_callbacks=SubscriptionEventCallbacks(matched=self._on_goal_publishers_matched))
         self.create_service(SetBool, '~/enable_torque', self._on_enable_torque)
         self.create_service(Trigger, '~/emergency_stop', self._on_emergency_stop)
@@ -112,9 +115,8 @@ class DynamixelBridgeNode(LifecycleNode):
         self._core_lock = threading.RLock()
         self._cycle_thread: Optional[threading.Thread] = None
         self._cycle_stop = threading.Event()
-        # set by an accepted motor_goals message (and by a stop): the control thread writes
-        # goals as they arrive, at most once between two cycles (see _wait_for_deadline)
-        self._goals_arrived = threading.Event()
+        # the goals the control thread wrote on arrival since the last cycle (at most one
+        # write between two cycles: see _wait_for_deadline)
         self._early_goals: Optional[Dict[int, int]] = None
         self._phase = bl.GoalPhase()  # steers the cycle so that goals meet an idle bus
         self._cycle_error: Optional[BaseException] = None
@@ -264,7 +266,6 @@ class DynamixelBridgeNode(LifecycleNode):
         self._period = 1.0 / p.control_rate
         self._slow_timer = self.create_timer(p.diagnostics_period, self._on_slow)
         self._cycle_stop = threading.Event()
-        self._goals_arrived.clear()
         self._early_goals = None
         self._phase = bl.GoalPhase()
         sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
@@ -278,7 +279,7 @@ class DynamixelBridgeNode(LifecycleNode):
             self._slow_timer = None
         thread, self._cycle_thread = self._cycle_thread, None
         self._cycle_stop.set()
-        self._goals_arrived.set()
+        self._goal_intake.wake()
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout=5.0)
 
@@ -286,17 +287,25 @@ class DynamixelBridgeNode(LifecycleNode):
         """
         Run the control cycle at absolute deadlines in a thread of its own.
 
-        The executor then only wakes for goals, services and the slow timer, and a cycle never
-        waits behind them (nor they behind its serial I/O, beyond the shared lock). Goals that
-        arrive between two cycles are written at once (:meth:`_wait_for_deadline`), so they
-        reach the wire within about a millisecond of their arrival, not up to a period later.
+        The thread takes ``motor_goals`` itself (:class:`ThreadIntake`): the executor only
+        wakes for services, parameters and the slow timer, and a cycle never waits behind
+        them (nor they behind its serial I/O, beyond the shared lock). Goals that arrive
+        between two cycles are written at once (:meth:`_wait_for_deadline`), so they reach the
+        wire within about a millisecond of their arrival, not up to a period later.
         A cycle that falls more than a period behind restarts the schedule from now: no burst
         of catch-up cycles. An exception ends the loop and is raised again on the executor (the
         node's exit path then turns torque off).
         """
-        stop = self._cycle_stop
+        self._goal_intake.claim()
+        try:
+            self._run_cycles(self._cycle_stop)
+        finally:
+            self._goal_intake.release()
+
+    def _run_cycles(self, stop: threading.Event) -> None:
         deadline = time.monotonic()
         busy = 0.0
+        cpu_base, cpu_start = self.control_thread_cpu_s, time.thread_time()
         while not stop.is_set():
             period = self._period
             deadline += period
@@ -309,20 +318,17 @@ class DynamixelBridgeNode(LifecycleNode):
                 started = time.monotonic()
                 deadline += self._phase.shift(started, period, busy)
                 try:
-                    self._timed(self._on_cycle)
+                    self._take_goals()  # those that came after the wait: the cycle uses them
+                    self._on_cycle()
                 finally:
                     self._lock.release()
                 busy = time.monotonic() - started
+                self.control_thread_cpu_s = cpu_base + time.thread_time() - cpu_start
             except Exception as error:  # noqa: B902 (handed to the executor, not swallowed)
                 if self.context.ok():
                     self._cycle_error = error
                     self._cycle_failed.trigger()
                 return
-
-    def _timed(self, step) -> None:
-        cpu_before = time.thread_time()
-        step()
-        self.control_thread_cpu_s += time.thread_time() - cpu_before
 
     def _wait_for_deadline(self, deadline: float) -> float:
         """
@@ -331,24 +337,33 @@ class DynamixelBridgeNode(LifecycleNode):
         One early write at most between two cycles: a publisher faster than the control rate
         then costs no more bus time than one at the rate (the cycle writes the rest).
         """
-        stop, arrived = self._cycle_stop, self._goals_arrived
+        stop, intake = self._cycle_stop, self._goal_intake
         while True:
             delay = deadline - time.monotonic()
             if delay <= 0.0 or stop.is_set():
                 return delay
-            if self._early_goals is not None:  # written since the last cycle
-                stop.wait(delay)
+            if not intake.wait(delay) or not self._take_goals() \
+                    or self._early_goals is not None:  # one write between cycles: done
                 continue
-            if not arrived.wait(delay):
-                continue
-            arrived.clear()
+            delay = deadline - time.monotonic()
             if stop.is_set() or not self._lock.acquire(timeout=max(delay, 0.0)):
                 continue
             try:
                 if self._early_goals is None:
-                    self._timed(self._write_arrived_goals)
+                    self._write_arrived_goals()
             finally:
                 self._lock.release()
+
+    def _take_goals(self) -> bool:
+        """Accept the motor_goals waiting (control thread); True if any was accepted."""
+        messages = self._goal_intake.take()
+        if not messages:
+            return False
+        self._phase.goal_arrived(time.monotonic())
+        accepted = False
+        for msg in messages:
+            accepted = self._accept_goals(msg) or accepted
+        return accepted
 
     def _write_arrived_goals(self) -> None:
         """Write the goals that just arrived (between cycles, under the node lock)."""
@@ -773,6 +788,7 @@ class DynamixelBridgeNode(LifecycleNode):
 
     # -- goals ------------------------------------------------------------------------------
     @_core_locked
+    @_core_locked
     def _on_goal_publishers_matched(self, info) -> None:
         self._matched_goal_publishers = info.current_count
         self._check_goal_publishers(now=True)
@@ -794,9 +810,8 @@ class DynamixelBridgeNode(LifecycleNode):
         self._log_event(self._core.publisher_conflict(text))
 
     def _on_goals(self, msg: JointState) -> None:
-        self._phase.goal_arrived(time.monotonic())
-        if self._accept_goals(msg):
-            self._write_or_wake()
+        """Accept goals on the executor: only while no control thread runs (unconfigured)."""
+        self._accept_goals(msg)
 
     @_core_locked
     def _accept_goals(self, msg: JointState) -> bool:
@@ -819,25 +834,6 @@ class DynamixelBridgeNode(LifecycleNode):
                 self.get_logger().warning(f'motor_goals refused, nothing written: {refusal}')
             return False
         return True
-
-    def _write_or_wake(self) -> None:
-        """
-        Write accepted goals now if the bus is free; else leave them to the control thread.
-
-        Written here (on the executor thread) the goals skip a hand-over of the GIL to the
-        control thread; while the thread holds the bus (a cycle, a service) it writes them as
-        soon as it lets go. Either way one early write at most between two cycles.
-        """
-        if self._cycle_thread is None or self._early_goals is not None:
-            return
-        if not self._lock.acquire(blocking=False):
-            self._goals_arrived.set()
-            return
-        try:
-            if self._early_goals is None and self._cycle_thread is not None:
-                self._timed(self._write_arrived_goals)
-        finally:
-            self._lock.release()
 
     # -- services ---------------------------------------------------------------------------
     def _connected(self) -> bool:
@@ -1026,6 +1022,7 @@ class DynamixelBridgeNode(LifecycleNode):
     def destroy_node(self):
         """Turn torque off (if not done yet), then destroy the node."""
         self.close()
+        self._goal_intake.destroy()
         return super().destroy_node()
 
 
