@@ -133,13 +133,51 @@ class _PortHandler(PortHandler):
                                + self.timeout_margin_ms)
 
     def readPort(self, length):  # noqa: N802 (SDK method name)
-        data = self.ser.read(length)
+        """
+        Return up to ``length`` bytes: what is there, else what comes within 1 ms.
+
+        Once the first bytes of a packet are in, the rest comes at the line rate: this
+        sleeps for their wire time and reads them at once, rather than waking (and reading)
+        for every few bytes (the SDK asks for a status packet in two or three pieces; woken
+        per byte group it made 27 reads of 8 status packets, 0.3-0.4 ms of CPU a cycle).
+        """
+        fd = self.ser.fileno()
+        data = _read_available(fd, length)
+        if len(data) >= length:
+            return data
+        remaining_ms = self.packet_timeout - self.getTimeSinceStart()
+        if remaining_ms <= 0.0:
+            return data
         if not data:
+            ready, _, _ = select.select([fd], [], [], min(remaining_ms, 1.0) / 1000.0)
+            if not ready:
+                return data
+            data = _read_available(fd, length, readable=True)
+            if len(data) >= length:
+                return data
             remaining_ms = self.packet_timeout - self.getTimeSinceStart()
-            if remaining_ms > 0.0:
-                select.select([self.ser.fileno()], [], [], min(remaining_ms, 1.0) / 1000.0)
-                data = self.ser.read(length)
-        return data
+        rest_ms = min((length - len(data)) * self.tx_time_per_byte, remaining_ms)
+        if rest_ms > 0.0:
+            time.sleep(rest_ms / 1000.0)
+        return data + _read_available(fd, length - len(data))
+
+
+def _read_available(fd: int, length: int, readable: bool = False) -> bytes:
+    """
+    Read what the port holds, up to ``length`` bytes, without waiting.
+
+    The port's descriptor is non-blocking (pyserial opens it so, with VMIN 0: an empty read
+    is no data, not end of file). Nothing to read while ``select`` said readable is a device
+    gone (pyserial says the same): SerialException.
+    """
+    try:
+        data = os.read(fd, length)
+    except (BlockingIOError, InterruptedError):
+        data = b''
+    if readable and not data and length > 0:
+        raise serial.SerialException('device reports readiness to read but returned no '
+                                     'data (device disconnected?)')
+    return data
 
 
 def ftdi_latency_ms(port: str) -> Optional[int]:
