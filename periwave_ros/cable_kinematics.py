@@ -69,6 +69,10 @@ class CableKinematicsNode(Node):
         goals.header.stamp = msg.header.stamp
         goals.name, goals.position, goals.velocity = cords_to_motors(cords, self._motors)
         self._goals_pub.publish(goals)
+        # Let go of the GIL for a moment: a bridge in this process (bringup) has its control
+        # thread woken by this message and takes it now, not after the interpreter's switch
+        # interval (stamp -> bus p50 2.1 -> 1.4 ms in bench_latency). Costs ~2 us otherwise.
+        time.sleep(0)
         cables = JointState()
         cables.header.stamp = msg.header.stamp
         cables.name = cords.names
