@@ -7,7 +7,7 @@ every goal along its way, keyed by the stamp the gait gave it:
 
 * gait: the tick has published (the stamp is taken at the start of the tick);
 * kinematics: its ``joint_targets`` callback starts, and ends (``motor_goals`` published);
-* bridge: its ``motor_goals`` callback starts;
+* bridge: its control thread takes the ``motor_goals`` message (``_accept_goals``);
 * bus: the Sync Write of GOAL_POSITION that first carries that goal is handed to the port
   (``PortHandler.writePort``; its 26 bytes then take 0.26 ms on a 1 Mbit/s wire).
 
@@ -45,7 +45,7 @@ from std_srvs.srv import SetBool, Trigger
 INST_SYNC_WRITE = 0x83
 POINTS = ('gait', 'kin_in', 'kin_out', 'bridge_in', 'bus')
 LABELS = {'gait': 'gait published', 'kin_in': 'kinematics callback', 'kin_out':
-          'motor_goals published', 'bridge_in': 'bridge callback', 'bus': 'goal bytes to port'}
+          'motor_goals published', 'bridge_in': 'bridge takes it', 'bus': 'goal bytes to port'}
 
 
 class Probe:
@@ -86,13 +86,13 @@ def instrument() -> None:
         on_targets(node, msg)
         PROBE.mark('kin_out', stamp)
 
-    on_goals = DynamixelBridgeNode._on_goals
+    accept_goals = DynamixelBridgeNode._accept_goals
 
     def timed_goals(node, msg):
         stamp = _stamp_ns(msg)
         PROBE.mark('bridge_in', stamp)
-        PROBE.latest_goal_stamp = stamp  # before: the callback may write the goal itself
-        on_goals(node, msg)
+        PROBE.latest_goal_stamp = stamp  # before: the goal may be written right after
+        return accept_goals(node, msg)
 
     write_port = PortHandler.writePort
 
@@ -107,7 +107,7 @@ def instrument() -> None:
 
     GaitGeneratorNode._tick = timed_tick
     CableKinematicsNode._on_targets = timed_targets
-    DynamixelBridgeNode._on_goals = timed_goals
+    DynamixelBridgeNode._accept_goals = timed_goals
     PortHandler.writePort = timed_write
 
 
