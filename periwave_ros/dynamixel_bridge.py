@@ -14,11 +14,12 @@ aligns the goals and turns torque on (``~/enable_torque`` true does the same); d
 and turns torque off; cleanup closes the port; an error goes to error processing (torque off,
 port closed). :meth:`DynamixelBridgeNode.start` (run at once when ``autostart`` is true)
 configures and, if ``torque_policy`` is ``on_start``, activates, raising BridgeStartupError
-with the reason. One timer runs the control cycle (one Sync Write, one Sync Read) and a slower
-one the diagnostics. :meth:`close` turns torque off
-and runs on every exit path of ``main``. Safety decisions live in ``BridgeCore``, among them the
-goal slew: a goal that jumps (after torque-on, a HOLDING spell, a restarted gait) is caught up
-with at ``goal_catch_up_speed`` instead of at the servos' profile velocity.
+with the reason. A thread of its own runs the control cycle (one Sync Write, one Sync Read) at
+absolute deadlines and takes ``motor_goals`` itself (``ThreadIntake``); a timer runs the
+diagnostics. :meth:`close` turns torque off and runs on every exit path of ``main``. Safety
+decisions live in ``BridgeCore``, among them the goal slew: a goal that jumps (after
+torque-on, a HOLDING spell, a restarted gait) is caught up with at ``goal_catch_up_speed``
+instead of at the servos' profile velocity.
 """
 
 import functools
