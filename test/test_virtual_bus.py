@@ -939,6 +939,16 @@ def test_client_sync_read_keeps_the_answers_of_the_others(bus, client):
     assert states[4].hardware_alert and not states[1].hardware_alert
 
 
+def test_client_sync_read_unstuffs_the_replies(bus, client):
+    """A status packet whose data holds FF FF FD is stuffed on the wire: framed, it is not."""
+    for dxl_id in (2, 3):
+        bus.axis(dxl_id).set_register(ct.GOAL_POSITION, STUFFED_GOAL)
+    values, errors = client.read_entry_all(ct.GOAL_POSITION)
+    assert errors == {}
+    assert [values[i] for i in IDS] == [
+        STUFFED_GOAL if i in (2, 3) else bus.axis(i).register(ct.GOAL_POSITION) for i in IDS]
+
+
 def test_client_short_timeout_bounds_a_missing_servo(bus):
     bus.set_latency(0.3, dxl_id=1)  # far beyond the default 4 ms margin
     with DxlBus(bus.device_path, 1_000_000, IDS) as quick:

@@ -29,6 +29,7 @@ from dynamixel_sdk import COMM_RX_CORRUPT, COMM_RX_TIMEOUT, COMM_SUCCESS, GroupS
 from dynamixel_sdk import GroupSyncWrite
 from dynamixel_sdk import INST_PING, INST_READ, INST_WRITE, PacketHandler, PortHandler
 from periwave_ros.core import control_table as ct
+from periwave_ros.core import vbus_framing as framing
 import serial
 
 BROADCAST_ID = 0xFE
@@ -552,7 +553,9 @@ class DxlBus:
 
         Unlike ``GroupSyncRead.rxPacket`` this keeps every reply that arrives (a silent servo
         costs only itself) and keeps each status packet's error byte (the hardware alert).
-        A lost port raises; a silent or corrupt servo is reported in ``errors``.
+        The replies are read together and framed by ``vbus_framing.PacketParser`` (one SDK
+        ``rxPacket`` per reply cost 0.5-0.6 ms of CPU a cycle for 8 servos). A lost port
+        raises; a silent or corrupt servo is reported in ``errors``.
         """
         ids = tuple(self.ids if ids is None else ids)
         operation = f'sync read {address}+{length}'
@@ -571,17 +574,30 @@ class DxlBus:
                 + len(ids) * port.reply_delay_ms + port.timeout_margin_ms)
             pending = set(ids)
             last_result = COMM_RX_TIMEOUT
-            for _ in range(3 * len(ids)):  # each turn consumes a packet or ends in timeout
-                packet, last_result = self._call(operation, None, self._packet.rxPacket,
-                                                 self._port, False)
-                if last_result == COMM_SUCCESS:
-                    dxl_id = packet[_PKT_ID]
-                    if dxl_id not in pending or packet[5] | (packet[6] << 8) not in (
-                            length + 4, 4):  # a late reply to something else: skip it
+            parser = framing.PacketParser()
+            reply_size = 11 + length
+            while pending:
+                # all the replies still to come, in one read (readPort waits for their wire
+                # time once the first bytes are in); framed here, not by one rxPacket each
+                chunk = self._call(operation, None, port.readPort, reply_size * len(pending))
+                if not chunk:
+                    if port.isPacketTimeout():
+                        break
+                    continue
+                for packet, _ in parser.feed(chunk, time.monotonic()):
+                    dxl_id = packet.dxl_id
+                    if packet.instruction != framing.STATUS or dxl_id not in pending:
                         continue
+                    if not packet.crc_ok:
+                        pending.discard(dxl_id)
+                        errors[dxl_id] = DxlError(port=self.port, operation=operation,
+                                                  dxl_id=dxl_id, comm_result=COMM_RX_CORRUPT)
+                        continue
+                    if len(packet.params) not in (length + 1, 1):
+                        continue  # a late reply to something else: skip it
                     pending.discard(dxl_id)
-                    error = packet[_PKT_ERROR]
-                    payload = bytes(packet[_PKT_PARAMETER:_PKT_PARAMETER + length])
+                    error = packet.params[0]
+                    payload = packet.params[1:]
                     if error & 0x7F or len(payload) < length:
                         errors[dxl_id] = DxlError(
                             port=self.port, operation=operation, dxl_id=dxl_id, error=error,
@@ -589,15 +605,6 @@ class DxlBus:
                     else:
                         data[dxl_id] = payload
                         alerts[dxl_id] = bool(error & ct.ALERT_BIT)
-                    if not pending:
-                        break
-                elif port.packet_timeout == 0:  # the SDK zeroes it once timed out
-                    break
-                elif len(packet) > _PKT_ID and packet[_PKT_ID] in pending:  # bad CRC
-                    dxl_id = packet[_PKT_ID]
-                    pending.discard(dxl_id)
-                    errors[dxl_id] = DxlError(port=self.port, operation=operation,
-                                              dxl_id=dxl_id, comm_result=last_result)
             port.is_using = False
             for dxl_id in ids:
                 if dxl_id in pending:

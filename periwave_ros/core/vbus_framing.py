@@ -1,8 +1,10 @@
 """
 Dynamixel Protocol 2.0 framing: the constants, CRC-16, byte stuffing, packets and a parser.
 
-Pure functions and data (no I/O), used by the virtual bus and its tests. The e-Manual's
-Protocol 2.0 page is the reference (its Ping example has the CRC 0x4E19).
+Pure functions and data (no I/O), used by the virtual bus (instruction packets in) and by
+``dxl_bus`` (the status packets of a Sync Read, framed in one pass instead of one SDK
+``rxPacket`` each). The e-Manual's Protocol 2.0 page is the reference (its Ping example has
+the CRC 0x4E19).
 """
 
 from typing import Iterable, List, NamedTuple, Tuple
@@ -94,7 +96,11 @@ def build_packet(dxl_id: int, instruction: int, params: bytes = b'') -> bytes:
 
 
 class Packet(NamedTuple):
-    """A parsed instruction packet; ``params`` are unstuffed, ``crc_ok`` False on CRC error."""
+    """
+    A parsed packet; ``params`` are unstuffed, ``crc_ok`` False on CRC error.
+
+    A status packet has ``instruction`` STATUS and its error byte first in ``params``.
+    """
 
     dxl_id: int
     instruction: int
