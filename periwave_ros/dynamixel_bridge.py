@@ -343,8 +343,11 @@ class DynamixelBridgeNode(LifecycleNode):
             delay = deadline - time.monotonic()
             if delay <= 0.0 or stop.is_set():
                 return delay
+            if self._early_goals is not None:  # written since the last cycle: the cycle
+                stop.wait(delay)                  # takes what comes meanwhile
+                continue
             if not intake.wait(delay) or not self._take_goals() \
-                    or self._early_goals is not None:  # one write between cycles: done
+                    or self._early_goals is not None:
                 continue
             delay = deadline - time.monotonic()
             if stop.is_set() or not self._lock.acquire(timeout=max(delay, 0.0)):
