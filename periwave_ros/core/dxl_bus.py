@@ -584,7 +584,7 @@ class DxlBus:
                     if port.isPacketTimeout():
                         break
                     continue
-                for packet, _ in parser.feed(chunk, time.monotonic()):
+                for packet, _ in parser.feed(chunk):  # no inter-byte timeout: a VM stall
                     dxl_id = packet.dxl_id
                     if packet.instruction != framing.STATUS or dxl_id not in pending:
                         continue
