@@ -117,6 +117,11 @@ class _PortHandler(PortHandler):
         super().__init__(port_name)
         self.timeout_margin_ms = timeout_margin_ms
         self.reply_delay_ms = 0.0  # the servos' return delay, waited once per status packet
+        self._slept = False  # readPort has slept for the rest of this read once
+
+    def setPacketTimeoutMillis(self, msec):  # noqa: N802 (SDK method name)
+        self._slept = False
+        super().setPacketTimeoutMillis(msec)
 
     def setupPort(self, cflag_baud):  # noqa: N802 (SDK method name)
         if self.is_open:
@@ -129,6 +134,7 @@ class _PortHandler(PortHandler):
         return True
 
     def setPacketTimeout(self, packet_length):  # noqa: N802 (SDK method name)
+        self._slept = False
         self.packet_start_time = self.getCurrentTime()
         self.packet_timeout = (self.tx_time_per_byte * packet_length + self.reply_delay_ms
                                + self.timeout_margin_ms)
@@ -158,7 +164,12 @@ class _PortHandler(PortHandler):
                 return data
             remaining_ms = self.packet_timeout - self.getTimeSinceStart()
         rest_ms = min((length - len(data)) * self.tx_time_per_byte, remaining_ms)
-        if rest_ms > 0.0:
+        if rest_ms <= 0.0:
+            return data
+        if self._slept:  # once per read: the stragglers are waited for, not slept for
+            select.select([fd], [], [], rest_ms / 1000.0)
+        else:
+            self._slept = True
             time.sleep(rest_ms / 1000.0)
         return data + _read_available(fd, length - len(data))
 
