@@ -110,6 +110,9 @@ class SyncReadResult(NamedTuple):
     errors: Dict[int, DxlError]
 
 
+SLEEP_SHORT_MS = 0.25  # readPort wakes this long before the rest of a read is due
+
+
 class _PortHandler(PortHandler):
     """PortHandler with a short packet timeout, a blocking wait and an exclusive open."""
 
@@ -166,11 +169,11 @@ class _PortHandler(PortHandler):
         rest_ms = min((length - len(data)) * self.tx_time_per_byte, remaining_ms)
         if rest_ms <= 0.0:
             return data
-        if self._slept:  # once per read: the stragglers are waited for, not slept for
+        if self._slept or rest_ms <= SLEEP_SHORT_MS:  # the stragglers: woken by their bytes
             select.select([fd], [], [], rest_ms / 1000.0)
-        else:
+        else:  # once a read, short of the rest's wire time by a sleep's usual overshoot
             self._slept = True
-            time.sleep(rest_ms / 1000.0)
+            time.sleep((rest_ms - SLEEP_SHORT_MS) / 1000.0)
         return data + _read_available(fd, length - len(data))
 
 
