@@ -28,6 +28,22 @@ def rig(rclpy_context):
     h.close()
 
 
+def start_taker(intake, taken, stop, name='taker'):
+    """Start a thread that claims ``intake`` and takes into ``taken`` until ``stop``."""
+    def thread():
+        intake.claim()
+        try:
+            while not stop.is_set():
+                if intake.wait(0.05):
+                    taken.extend(intake.take())
+        finally:
+            intake.release()
+
+    worker = threading.Thread(target=thread, name=name)
+    worker.start()
+    return worker
+
+
 def test_released_the_executor_runs_the_callback(rig):
     h, node, talker, intake, callbacks, matched = rig
     publisher = talker.create_publisher(JointState, 'goals', 10)
@@ -40,18 +56,7 @@ def test_released_the_executor_runs_the_callback(rig):
 def test_claimed_the_thread_takes_every_message_and_the_executor_none(rig):
     h, node, talker, intake, callbacks, matched = rig
     taken, stop = [], threading.Event()
-
-    def thread():
-        intake.claim()
-        try:
-            while not stop.is_set():
-                if intake.wait(0.05):
-                    taken.extend(m.position[0] for m in intake.take())
-        finally:
-            intake.release()
-
-    worker = threading.Thread(target=thread, name='taker')
-    worker.start()
+    worker = start_taker(intake, taken, stop, name='taker')
     try:
         time.sleep(0.2)
         publisher = talker.create_publisher(JointState, 'goals', 10)
@@ -66,7 +71,7 @@ def test_claimed_the_thread_takes_every_message_and_the_executor_none(rig):
         stop.set()
         intake.wake()
         worker.join(timeout=5.0)
-    assert taken == [float(i) for i in range(20)]
+    assert [m.position[0] for m in taken] == [float(i) for i in range(20)]
     assert callbacks == []
     assert matched == [(1, 'taker')]  # the events go with the data: to the thread
     # released: the executor has the subscription back at once (woken to rebuild)
@@ -115,18 +120,7 @@ def test_a_claimed_intake_does_not_wake_the_executor_per_message(rclpy_context, 
     executor = SingleThreadedExecutor(context=rclpy_context)
     executor.add_node(node)
     taken, stop = [], threading.Event()
-
-    def thread():
-        intake.claim()
-        try:
-            while not stop.is_set():
-                if intake.wait(0.05):
-                    taken.extend(intake.take())
-        finally:
-            intake.release()
-
-    worker = threading.Thread(target=thread)
-    worker.start()
+    worker = start_taker(intake, taken, stop)
     publisher = talker.create_publisher(JointState, 'quiet', 10)
     try:
         executor.spin_once(timeout_sec=0.5)  # matched meanwhile
