@@ -297,11 +297,21 @@ class DynamixelBridgeNode(LifecycleNode):
         of catch-up cycles. An exception ends the loop and is raised again on the executor (the
         node's exit path then turns torque off).
         """
-        self._goal_intake.claim()
+        try:
+            self._goal_intake.claim()
+        except Exception as error:  # noqa: B902 (handed to the executor, not swallowed)
+            self._hand_over(error)
+            return
         try:
             self._run_cycles(self._cycle_stop)
         finally:
             self._goal_intake.release()
+
+    def _hand_over(self, error: BaseException) -> None:
+        """Raise a control thread's exception again on the executor (its exit path)."""
+        if self.context.ok():
+            self._cycle_error = error
+            self._cycle_failed.trigger()
 
     def _run_cycles(self, stop: threading.Event) -> None:
         deadline = time.monotonic()
@@ -316,19 +326,19 @@ class DynamixelBridgeNode(LifecycleNode):
                     deadline = time.monotonic()
                 if stop.is_set() or not self._lock.acquire(timeout=period):
                     continue
-                started = time.monotonic()
-                deadline += self._phase.shift(started, period, busy)
                 try:
-                    self._take_goals()  # those that came after the wait: the cycle uses them
+                    # those that came after the wait (the cycle uses them); before the phase
+                    # shift, which starts the next cycle's count of first arrivals
+                    self._take_goals()
+                    started = time.monotonic()
+                    deadline += self._phase.shift(started, period, busy)
                     self._on_cycle()
                 finally:
                     self._lock.release()
                 busy = time.monotonic() - started
                 self.control_thread_cpu_s = cpu_base + time.thread_time() - cpu_start
             except Exception as error:  # noqa: B902 (handed to the executor, not swallowed)
-                if self.context.ok():
-                    self._cycle_error = error
-                    self._cycle_failed.trigger()
+                self._hand_over(error)
                 return
 
     def _wait_for_deadline(self, deadline: float) -> float:
@@ -346,14 +356,15 @@ class DynamixelBridgeNode(LifecycleNode):
             if self._early_goals is not None:  # written since the last cycle: the cycle
                 stop.wait(delay)                  # takes what comes meanwhile
                 continue
-            if not intake.wait(delay) or not self._take_goals() \
-                    or self._early_goals is not None:
+            if not intake.wait(delay):
                 continue
+            # the BridgeCore lock only after the node lock, with a timeout: a transition that
+            # holds both and stops this thread must not wait for it
             delay = deadline - time.monotonic()
             if stop.is_set() or not self._lock.acquire(timeout=max(delay, 0.0)):
                 continue
             try:
-                if self._early_goals is None:
+                if self._take_goals() and self._early_goals is None:
                     self._write_arrived_goals()
             finally:
                 self._lock.release()
@@ -363,7 +374,7 @@ class DynamixelBridgeNode(LifecycleNode):
         messages = self._goal_intake.take()
         if not messages:
             return False
-        self._phase.goal_arrived(time.monotonic())
+        self._phase.goal_arrived(time.monotonic(), len(messages))
         accepted = False
         for msg in messages:
             accepted = self._accept_goals(msg) or accepted
@@ -792,10 +803,10 @@ class DynamixelBridgeNode(LifecycleNode):
 
     # -- goals ------------------------------------------------------------------------------
     @_core_locked
-    @_core_locked
     def _on_goal_publishers_matched(self, info) -> None:
+        """Note the count (control thread or executor, no lock); the next check uses it."""
         self._matched_goal_publishers = info.current_count
-        self._check_goal_publishers(now=True)
+        self._next_graph_check = 0.0  # the next goal or slow timer checks the graph at once
 
     def _check_goal_publishers(self, *, now: bool = False) -> None:
         """Fault while more than one node publishes motor_goals (two stacks in one domain)."""

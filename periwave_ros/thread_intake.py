@@ -14,6 +14,7 @@ waits on woke for every message with nothing to do (about 440 times a second for
 messages a second here, Fast DDS). Released, the executor runs the callbacks as usual.
 """
 
+import threading
 from typing import List
 
 from rclpy.callback_groups import CallbackGroup
@@ -55,23 +56,35 @@ class ThreadIntake:
         self._guard = GuardCondition(None, None, context=node.context)
         self._wait_set = None
         self._handlers = ()
+        self._owner = None
 
     def claim(self) -> None:
         """Take the subscription from the executor (call from the thread that will wait)."""
         self._handlers = tuple(self.subscription.event_handlers)
         self._wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, len(self._handlers),
                                         self._node.context.handle)
+        self._owner = threading.current_thread()
         self._group.owned = True
+        self._wake_executor()  # its wait set still holds the subscription and its events
 
     def release(self) -> None:
         """Give the subscription back to the executor (from the thread that claimed it)."""
+        if self._owner is not threading.current_thread():
+            return  # not this thread's (a late release of a thread given up on)
+        self._owner = None
         self._group.owned = False
         wait_set, self._wait_set = self._wait_set, None
         if wait_set is not None:
             wait_set.destroy_when_not_in_use()
+        self._wake_executor()  # its wait set was built without the subscription
+
+    def _wake_executor(self) -> None:
         executor = self._node.executor
         if executor is not None:
-            executor.wake()  # its wait set was built without the subscription
+            try:
+                executor.wake()
+            except InvalidHandle:  # shutting down
+                pass
 
     def wake(self) -> None:
         """End a :meth:`wait` early (from any thread)."""

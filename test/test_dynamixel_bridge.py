@@ -12,6 +12,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -358,8 +359,20 @@ def test_goal_phase_steers_goals_into_the_idle_part_of_the_period(goal_at, busy,
     phase.goal_arrived(-0.001)  # before the cycle started: not this cycle's goal
     if goal_at is not None:
         phase.goal_arrived(goal_at)
-        phase.goal_arrived(goal_at + 0.0005)  # the first goal of the cycle counts
     assert phase.shift(0.01, 0.01, busy) == pytest.approx(expected, abs=1e-12)
+
+
+@pytest.mark.parametrize('arrivals', [[(0.002, 1), (0.006, 1)], [(0.002, 2)], [(0.001, 4)]])
+def test_goal_phase_leaves_a_publisher_faster_than_the_rate_alone(arrivals):
+    # several goals a cycle: no phase puts them all in the idle part; steering on the first
+    # moved every deadline by the full 5 % and the rate ran 5 % off (47.7 Hz of 50)
+    phase = bl.GoalPhase()
+    phase.shift(0.0, 0.01, 0.004)
+    for when, count in arrivals:
+        phase.goal_arrived(when, count)
+    assert phase.shift(0.01, 0.01, 0.004) == 0.0
+    phase.goal_arrived(0.012)  # one goal in the next cycle: steered again
+    assert phase.shift(0.02, 0.01, 0.004) != 0.0
 
 
 def test_motor_diagnostic_decodes_errors():
@@ -622,6 +635,65 @@ def test_lifecycle_transitions_drive_the_port_and_the_torque(rig):
     assert made.registers(ct.TORQUE_ENABLE) == [0] * 8
     assert lifecycle(made, 'configure') == (True, 'inactive')
     made.wait_state('ready')
+
+
+def test_transitions_are_not_held_up_by_goals_coming_in(rig):
+    # A transition holds both locks while it stops the control thread, and joins it for up
+    # to 5 s. The thread took the BridgeCore lock for an arriving goal without the node lock,
+    # so it could wait for the transition (found in review; these runs did not catch it
+    # stalling before the fix: a guard on the transitions' time with goals coming in).
+    made = rig(torque_policy='on_start')
+    made.stream([0.1] * 8, 0.3)
+    made.wait_state('running')
+    stop = threading.Event()
+
+    def keep_sending():
+        while not stop.is_set():
+            made.send([0.1] * 8)
+            time.sleep(0.002)
+
+    sender = threading.Thread(target=keep_sending)
+    sender.start()
+    try:
+        made.h.spin_for(0.2)
+        for transition in ('deactivate', 'cleanup'):
+            started = time.monotonic()
+            success, _ = lifecycle(made, transition)
+            took = time.monotonic() - started
+            assert success, transition
+            # the call itself waits 0.2 s for the new client (harness) and reads the state
+            assert took < 2.5, f'{transition} took {took:.2f} s with goals coming in'
+    finally:
+        stop.set()
+        sender.join()
+    assert made.node.lifecycle_state == 'unconfigured'
+
+
+def test_a_publisher_faster_than_the_control_rate_leaves_the_rate_alone(rig):
+    # Goals taken at a cycle's start were counted as the next cycle's first arrival, at
+    # phase 0: with a publisher faster than the control rate the phase steering then moved
+    # every deadline by its full 5 % (the rate ran about 5 % off control_rate).
+    made = rig(torque_policy='on_start', control_rate=50.0)
+    made.stream([0.1] * 8, 0.3)
+    made.wait_state('running')
+    stop = threading.Event()
+
+    def keep_sending():
+        while not stop.is_set():
+            made.send([0.1] * 8)
+            time.sleep(0.004)  # about 200 Hz, four goals a cycle
+
+    sender = threading.Thread(target=keep_sending)
+    sender.start()
+    try:
+        made.h.spin_for(0.5)
+        cycles, started = made.node.stats.cycles, time.monotonic()
+        made.h.spin_for(4.0)
+        rate = (made.node.stats.cycles - cycles) / (time.monotonic() - started)
+    finally:
+        stop.set()
+        sender.join()
+    assert rate == pytest.approx(50.0, rel=0.02)
 
 
 def test_a_configure_error_goes_to_error_processing_with_torque_off(rig):

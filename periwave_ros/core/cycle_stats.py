@@ -72,23 +72,28 @@ class GoalPhase:
     max_shift: float = 0.05
     _cycle_start: Optional[float] = None
     _first_goal: Optional[float] = None
+    _arrivals: int = 0
 
-    def goal_arrived(self, when: float) -> None:
-        """Note a goal's arrival [s, monotonic] (the first one of a cycle counts)."""
-        if self._first_goal is None and self._cycle_start is not None \
-                and when >= self._cycle_start:
-            self._first_goal = when
+    def goal_arrived(self, when: float, count: int = 1) -> None:
+        """Note ``count`` goals arriving at ``when`` [s, monotonic] (the first one counts)."""
+        if self._cycle_start is not None and when >= self._cycle_start:
+            self._arrivals += count
+            if self._first_goal is None:
+                self._first_goal = when
 
     def shift(self, start: float, period: float, busy: float) -> float:
         """
         Start a cycle at ``start``; return the shift [s] for the next deadline.
 
         ``busy`` is how long the previous cycle held the bus [s]. No goal in the previous
-        cycle (a stopped or slower publisher): no shift.
+        cycle (a stopped or slower publisher), or more than one (a publisher faster than the
+        control rate, which no phase puts in the idle part): no shift. Steered on the first
+        of several goals, every cycle moved by the full ``max_shift`` and the control rate
+        ran 5 % off.
         """
-        previous, first = self._cycle_start, self._first_goal
-        self._cycle_start, self._first_goal = start, None
-        if previous is None or first is None or period <= 0.0:
+        previous, first, arrivals = self._cycle_start, self._first_goal, self._arrivals
+        self._cycle_start, self._first_goal, self._arrivals = start, None, 0
+        if previous is None or first is None or arrivals > 1 or period <= 0.0:
             return 0.0
         target = 0.5 * (min(busy, period) + period)
         error = (first - previous - target + 0.5 * period) % period - 0.5 * period

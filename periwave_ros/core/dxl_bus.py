@@ -619,6 +619,8 @@ class DxlBus:
                     else:
                         data[dxl_id] = payload
                         alerts[dxl_id] = bool(error & ct.ALERT_BIT)
+                if pending and port.isPacketTimeout():
+                    break  # bytes keep coming but not the replies (noise, other packets)
             port.is_using = False
             for dxl_id in ids:
                 if dxl_id in pending:
