@@ -6,6 +6,7 @@ virtual bus (what a real servo would have received). They wait for states, never
 every wait is a bound, so a loaded machine makes them slower, not red.
 """
 
+import contextlib
 import math
 import os
 import re
@@ -462,6 +463,24 @@ class Rig:
             self.send(angles, names, velocities=velocities)
             self.h.spin_for(0.02)
 
+    @contextlib.contextmanager
+    def sending(self, angles, period_s):
+        """Publish ``angles`` every ``period_s`` from a thread of its own while inside."""
+        stop = threading.Event()
+
+        def keep_sending():
+            while not stop.is_set():
+                self.send(angles)
+                time.sleep(period_s)
+
+        sender = threading.Thread(target=keep_sending)
+        sender.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            sender.join()
+
     def call(self, srv, name, **fields):
         return self.h.call(srv, f'/dynamixel_bridge/{name}', srv.Request(**fields))
 
@@ -645,16 +664,7 @@ def test_transitions_are_not_held_up_by_goals_coming_in(rig):
     made = rig(torque_policy='on_start')
     made.stream([0.1] * 8, 0.3)
     made.wait_state('running')
-    stop = threading.Event()
-
-    def keep_sending():
-        while not stop.is_set():
-            made.send([0.1] * 8)
-            time.sleep(0.002)
-
-    sender = threading.Thread(target=keep_sending)
-    sender.start()
-    try:
+    with made.sending([0.1] * 8, 0.002):
         made.h.spin_for(0.2)
         for transition in ('deactivate', 'cleanup'):
             started = time.monotonic()
@@ -663,9 +673,6 @@ def test_transitions_are_not_held_up_by_goals_coming_in(rig):
             assert success, transition
             # the call itself waits 0.2 s for the new client (harness) and reads the state
             assert took < 2.5, f'{transition} took {took:.2f} s with goals coming in'
-    finally:
-        stop.set()
-        sender.join()
     assert made.node.lifecycle_state == 'unconfigured'
 
 
@@ -676,23 +683,11 @@ def test_a_publisher_faster_than_the_control_rate_leaves_the_rate_alone(rig):
     made = rig(torque_policy='on_start', control_rate=50.0)
     made.stream([0.1] * 8, 0.3)
     made.wait_state('running')
-    stop = threading.Event()
-
-    def keep_sending():
-        while not stop.is_set():
-            made.send([0.1] * 8)
-            time.sleep(0.004)  # about 200 Hz, four goals a cycle
-
-    sender = threading.Thread(target=keep_sending)
-    sender.start()
-    try:
+    with made.sending([0.1] * 8, 0.004):  # about 200 Hz, four goals a cycle
         made.h.spin_for(0.5)
         cycles, started = made.node.stats.cycles, time.monotonic()
         made.h.spin_for(4.0)
         rate = (made.node.stats.cycles - cycles) / (time.monotonic() - started)
-    finally:
-        stop.set()
-        sender.join()
     assert rate == pytest.approx(50.0, rel=0.02)
 
 
