@@ -7,6 +7,7 @@ Subprocesses started by tests inherit the environment set here.
 """
 
 import fcntl
+import gc
 import os
 import random
 import tempfile
@@ -60,3 +61,8 @@ def rclpy_context():
         yield context
     finally:
         rclpy.try_shutdown(context=context)
+        # a shut-down context keeps its DDS participant, and the participant still lists
+        # the nodes of the test, until the context is destroyed: the next test's bringup
+        # then saw "another periwave stack" (a bridge of this one). Destroy it now.
+        gc.collect()
+        context.destroy()
