@@ -22,7 +22,7 @@ import os
 from pathlib import Path
 import threading
 import time
-from typing import Dict, List, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 from periwave_ros.core import recording as R
 from periwave_ros.core.bag import BagError, BagWriteError, BagWriter, new_bag_dir
@@ -90,6 +90,9 @@ class _Recorded:
         self.type_hash = type_hash
 
 
+RESEND_FIRST_NS = 500_000_000  # a snapshot request unanswered this long is sent again
+
+
 class _Snapshot:
     """A pending parameter snapshot of one node: list_parameters, then get_parameters."""
 
@@ -101,6 +104,12 @@ class _Snapshot:
         self.get_client = None
         self.names: List[str] = []
         self.requested = False
+        # the request in flight, sent again while its answer is missing: Fast DDS drops the
+        # answer of a client it has not matched yet (see ros_main.ServiceCalls); both are
+        # idempotent, and the first answer wins
+        self.resend: Optional[Callable[[], None]] = None
+        self.resend_at_ns = 0
+        self.resend_gap_ns = RESEND_FIRST_NS
 
 
 class BagRecorder(Node):
@@ -483,6 +492,10 @@ class BagRecorder(Node):
                     self._end_snapshot(fqn)
                 elif not snap.requested:
                     self._request_list(snap)
+                elif snap.resend is not None and now >= snap.resend_at_ns:
+                    snap.resend_gap_ns *= 2
+                    snap.resend_at_ns = now + snap.resend_gap_ns
+                    snap.resend()
 
     def _request_list(self, snap: _Snapshot) -> None:
         with self._lock:
@@ -494,13 +507,25 @@ class BagRecorder(Node):
             if not snap.list_client.service_is_ready():
                 return  # try again at the next poll
             snap.requested = True
-            future = snap.list_client.call_async(ListParameters.Request())
-        future.add_done_callback(lambda f, s=snap: self._on_list_done(s, f))
+            self._send(snap, lambda: snap.list_client.call_async(ListParameters.Request()),
+                       self._on_list_done)
+
+    def _send(self, snap: _Snapshot, call, on_done) -> None:
+        """Send a snapshot request now and note it for a resend (under the lock)."""
+        def send():
+            future = call()
+            future.add_done_callback(lambda f, s=snap: on_done(s, f))
+        snap.resend = send
+        snap.resend_gap_ns = RESEND_FIRST_NS
+        snap.resend_at_ns = time.monotonic_ns() + RESEND_FIRST_NS
+        send()
 
     def _on_list_done(self, snap: _Snapshot, future) -> None:
         with self._lock:
             if self._snapshots.get(snap.node_name) is not snap:
                 return  # cancelled or superseded (its clients are destroyed)
+            if snap.get_client is not None:
+                return  # the answer to a resend: the first one was taken
             if future.exception() is not None or future.result() is None:
                 self.get_logger().warning(f'list_parameters of {snap.node_name} failed: '
                                           f'{future.exception()}')
@@ -509,16 +534,17 @@ class BagRecorder(Node):
             snap.names = sorted(future.result().result.names)
             snap.get_client = self.create_client(GetParameters,
                                                  f'{snap.node_name}/get_parameters')
-            # The get service is announced with the list service; if it is not ready yet
-            # the request is queued by rclpy until it is (the timeout still applies).
-            # call_async does not block or run callbacks, so it is safe under the lock.
-            future = snap.get_client.call_async(GetParameters.Request(names=snap.names))
-        future.add_done_callback(lambda f, s=snap: self._on_get_done(s, f))
+            # The get service is announced with the list service; a request sent before
+            # this new client matched it is lost, and the resend sends it again (the
+            # timeout still applies). call_async does not block or run callbacks, so it is
+            # safe under the lock.
+            request = GetParameters.Request(names=snap.names)
+            self._send(snap, lambda: snap.get_client.call_async(request), self._on_get_done)
 
     def _on_get_done(self, snap: _Snapshot, future) -> None:
         with self._lock:
             if self._snapshots.get(snap.node_name) is not snap:
-                return  # cancelled or superseded
+                return  # cancelled, superseded, or the answer to a resend
             self._end_snapshot(snap.node_name)
             if future.exception() is not None or future.result() is None:
                 self.get_logger().warning(f'get_parameters of {snap.node_name} failed: '

@@ -52,7 +52,7 @@ from periwave_ros.dynamixel_bridge import BridgeStartupError, DynamixelBridgeNod
 from periwave_ros.gait_generator import DuplicateNodeError, GaitGeneratorNode
 from periwave_ros.qos import LATCHED
 from periwave_ros.ros_graph import unrecorded
-from periwave_ros.ros_main import call_service, STARTUP_ERRORS, StopSignals
+from periwave_ros.ros_main import ServiceCalls, STARTUP_ERRORS, StopSignals
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -97,6 +97,13 @@ class DomainError(RuntimeError):
     """Another periwave stack shares the ROS domain; the message says what was found."""
 
 
+MONITOR_SERVICES = (
+    (Trigger, '/dynamixel_bridge/capture_calibration'),
+    (SetBool, '/dynamixel_bridge/enable_torque'),
+    (Trigger, '/gait_generator/start'), (Trigger, '/gait_generator/stop'),
+    (Trigger, '/bag_recorder/start'), (Trigger, '/bag_recorder/stop'))
+
+
 class TrialMonitor(Node):
     """Watches the trial: tracking error, node states, diagnostics; calls the services."""
 
@@ -117,6 +124,11 @@ class TrialMonitor(Node):
         self.conflict: Optional[str] = None  # another stack found while ours runs
         self._domain_timer = None
         self._watched: Optional[Tuple[Mapping[str, int], Mapping[str, int]]] = None
+        self._calls = ServiceCalls(self, TrialError, check_stop)
+        # made before the nodes come up, so discovery has matched both ways long before the
+        # first call (these calls are not idempotent and are sent once: ServiceCalls)
+        for srv_type, name in MONITOR_SERVICES:
+            self._calls.client(srv_type, name)
 
     def graph(self) -> Tuple[List[str], Dict[str, List[str]]]:
         """Return (fully qualified node names, publisher node names per motor-path topic)."""
@@ -214,8 +226,8 @@ class TrialMonitor(Node):
                     self.faults.append(text)
 
     def call(self, srv_type, name, request, timeout=5.0):
-        """Call a service from the main thread while the executor spins elsewhere."""
-        return call_service(self, srv_type, name, request, timeout, TrialError, check_stop)
+        """Call a service from the main thread while the executor spins elsewhere (once)."""
+        return self._calls.call(srv_type, name, request, timeout)
 
 
 def parse_args(argv):

@@ -144,32 +144,84 @@ class StopSignals:
         self._previous = {}
 
 
-def call_service(node, srv_type, name: str, request, timeout: float, error: type,
-                 while_waiting=None):
+class ServiceCalls:
     """
-    Call a service from a thread other than the one spinning ``node``; return the response.
+    Service calls from a thread other than the one spinning ``node``, one client kept per name.
 
-    Raises ``error`` (an exception type of the caller's) naming the service when it is not
-    there, does not answer within ``timeout`` seconds, or fails. ``while_waiting`` is called
-    between polls (bringup checks for a stop request there).
+    A client made just before its call races discovery: Fast DDS drops the answer when the
+    server has not matched the client's reply reader 100 ms after the request came in
+    ("failed to send response (timeout): client will not receive response",
+    ros2/rmw_fastrtps#467 and #704), so on a loaded machine such a call never returns. Two
+    cures: a client is made once per service and kept, so only its first call can race;
+    and a call marked ``resend`` (an idempotent one, setting or reading parameters) is sent
+    again after 0.5 s, then 1 s, 2 s... while its answer is missing; the first answer wins.
+    A call that changes state when repeated (a Trigger that starts a bag, enabling torque)
+    is sent once: a lost answer is an error naming the service.
+
+    ``error`` is the caller's exception type; ``while_waiting`` is called between polls
+    (bringup checks for a stop request there).
     """
-    client = node.create_client(srv_type, name)
-    try:
+
+    RESEND_FIRST_S = 0.5
+    POLL_S = 0.01
+
+    def __init__(self, node, error: type, while_waiting: Optional[Callable[[], None]] = None):
+        self._node = node
+        self._error = error
+        self._while_waiting = while_waiting
+        self._clients: Dict[Tuple[str, type], object] = {}
+        self._lock = threading.Lock()
+
+    def client(self, srv_type, name: str):
+        """Return the kept client of ``name``; make it on the first use."""
+        with self._lock:
+            client = self._clients.get((name, srv_type))
+            if client is None:
+                client = self._node.create_client(srv_type, name)
+                self._clients[(name, srv_type)] = client
+            return client
+
+    def wait_for(self, srv_type, name: str, timeout: float) -> bool:
+        """Make the client of ``name`` now and wait up to ``timeout`` s for its server."""
+        return self.client(srv_type, name).wait_for_service(timeout_sec=timeout)
+
+    def call(self, srv_type, name: str, request, timeout: float, *, resend: bool = False):
+        """
+        Call ``name`` and return the response; raise the caller's error naming the service.
+
+        The error says whether the service is not there within ``timeout`` s, did not
+        answer within ``timeout`` s after the request, or failed.
+        """
+        client = self.client(srv_type, name)
         if not client.wait_for_service(timeout_sec=timeout):
-            raise error(f'service {name} is not available (is its node running?)')
-        future = client.call_async(request)
-        deadline = time.monotonic() + timeout
-        while not future.done():
-            if while_waiting is not None:
-                while_waiting()
-            if time.monotonic() > deadline:
-                raise error(f'service {name} did not answer within {timeout:g} s')
-            time.sleep(0.01)
-        if future.exception() is not None:
-            raise error(f'service {name} failed: {future.exception()}')
-        return future.result()
-    finally:
-        node.destroy_client(client)
+            raise self._error(f'service {name} is not available (is its node running?)')
+        now = time.monotonic()
+        deadline = now + timeout
+        gap = self.RESEND_FIRST_S
+        resend_at = now + gap if resend else float('inf')
+        futures = [client.call_async(request)]
+        try:
+            while True:
+                answered = next((f for f in futures if f.done()), None)
+                if answered is not None:
+                    break
+                if self._while_waiting is not None:
+                    self._while_waiting()
+                now = time.monotonic()
+                if now > deadline:
+                    raise self._error(f'service {name} did not answer within {timeout:g} s')
+                if now >= resend_at:
+                    futures.append(client.call_async(request))
+                    gap *= 2
+                    resend_at = now + gap
+                time.sleep(self.POLL_S)
+        finally:
+            for future in futures:
+                if not future.done():
+                    client.remove_pending_request(future)
+        if answered.exception() is not None:
+            raise self._error(f'service {name} failed: {answered.exception()}')
+        return answered.result()
 
 
 def run_node(node_factory, args=None, *, name: str = 'periwave_ros',

@@ -34,7 +34,7 @@ from periwave_ros.core import protocol as proto
 from periwave_ros.core.bag import BagError, open_bag, TRIAL_METADATA_NAME
 from periwave_ros.qos import LATCHED
 from periwave_ros.ros_graph import unrecorded
-from periwave_ros.ros_main import call_service, StopSignals
+from periwave_ros.ros_main import ServiceCalls, StopSignals
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.srv import GetParameters, SetParameters, SetParametersAtomically
 import rclpy
@@ -84,6 +84,7 @@ class RunnerNode(Node):
                                  qos_profile_sensor_data)
         self.create_service(Trigger, '~/next', self._on_next)
         self.create_service(SetBool, '~/outcome', self._on_outcome)
+        self._calls = ServiceCalls(self, RunnerError)
 
     # -- callbacks -------------------------------------------------------------------------
     def _on_gait_state(self, msg: String) -> None:
@@ -132,9 +133,19 @@ class RunnerNode(Node):
         return self.bridge_state.split(':')[0].strip()
 
     # -- calls (from the session thread; the executor spins elsewhere) ---------------------
-    def call(self, srv_type, name: str, request, timeout: float = 5.0):
-        """Call a service and wait for the answer; raise RunnerError naming it."""
-        return call_service(self, srv_type, name, request, timeout, RunnerError)
+    def call(self, srv_type, name: str, request, timeout: float = 5.0, *,
+             resend: bool = False):
+        """
+        Call a service and wait for the answer; raise RunnerError naming it.
+
+        ``resend``: the call is idempotent and is sent again while its answer is missing
+        (:class:`~periwave_ros.ros_main.ServiceCalls`).
+        """
+        return self._calls.call(srv_type, name, request, timeout, resend=resend)
+
+    def wait_for_service(self, srv_type, name: str, timeout: float) -> bool:
+        """Make the kept client of ``name`` and wait for its server (discovery runs early)."""
+        return self._calls.wait_for(srv_type, name, timeout)
 
     def trigger(self, name: str, timeout: float = 5.0) -> Any:
         """Call a Trigger service; return the response."""
@@ -145,7 +156,7 @@ class RunnerNode(Node):
         request = SetParametersAtomically.Request(
             parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()])
         result = self.call(SetParametersAtomically, f'{node}/set_parameters_atomically',
-                           request).result
+                           request, resend=True).result
         if not result.successful:
             raise RunnerError(f'{node} refused {values}: {result.reason}')
 
@@ -153,7 +164,8 @@ class RunnerNode(Node):
         """Set parameters one by one (for nodes whose values are independent)."""
         request = SetParameters.Request(
             parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()])
-        results = self.call(SetParameters, f'{node}/set_parameters', request).results
+        results = self.call(SetParameters, f'{node}/set_parameters', request,
+                            resend=True).results
         for (name, value), result in zip(values.items(), results):
             if not result.successful:
                 raise RunnerError(f'{node} refused {name} = {value!r}: {result.reason}')
@@ -161,7 +173,7 @@ class RunnerNode(Node):
     def get_parameters(self, node: str, names: List[str]) -> Dict[str, Any]:
         """Read parameters of ``node``."""
         response = self.call(GetParameters, f'{node}/get_parameters',
-                             GetParameters.Request(names=list(names)))
+                             GetParameters.Request(names=list(names)), resend=True)
         return {n: Parameter.from_parameter_msg(ParameterMsg(name=n, value=v)).value
                 for n, v in zip(names, response.values)}
 
@@ -282,14 +294,10 @@ class TrialSession:
         o = self.options
         for service in (f'{o.gait_node}/start', f'{o.gait_node}/stop',
                         f'{o.recorder_node}/start', f'{o.recorder_node}/stop'):
-            client = self.node.create_client(Trigger, service)
-            try:
-                if not client.wait_for_service(timeout_sec=10.0):
-                    raise RunnerError(f'service {service} is not available: start the '
-                                      'gait_generator and bag_recorder (or use bringup '
-                                      '--protocol)')
-            finally:
-                self.node.destroy_client(client)
+            if not self.node.wait_for_service(Trigger, service, 10.0):
+                raise RunnerError(f'service {service} is not available: start the '
+                                  'gait_generator and bag_recorder (or use bringup '
+                                  '--protocol)')
         values = {'mocap_topic': self.node.resolve_topic_name(self.protocol.mocap_topic)}
         if o.bag_dir is not None:
             values['output_dir'] = str(Path(o.bag_dir).resolve())

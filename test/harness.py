@@ -8,6 +8,7 @@ publishes ``/clock`` so nodes with ``use_sim_time`` tick at exact, repeatable in
 
 import os
 import signal
+import threading
 import time
 
 from rcl_interfaces.msg import Parameter as ParameterMsg
@@ -161,3 +162,39 @@ def sigkill_now(process) -> int:
     process.send_signal(signal.SIGKILL)
     process.wait(timeout=10)
     return kill_ns
+
+
+class ForgetfulServer:
+    """
+    A real service of ``node`` that takes every request and loses the first ``lose`` answers.
+
+    What Fast DDS does to a client it has not matched yet ("client will not receive
+    response"). The service is in no executor: a thread of its own takes the requests.
+    """
+
+    def __init__(self, node, srv_type, name, answer, lose):
+        self.node = node
+        self.service = node.create_service(srv_type, name, lambda request, response: response)
+        self.srv_type = srv_type
+        self.answer = answer
+        self.lose = lose
+        self.requests = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self):
+        while not self._stop.is_set():
+            taken = self.service.handle.service_take_request(self.srv_type.Request)
+            if not taken or taken[0] is None:
+                time.sleep(0.005)
+                continue
+            request, header = taken
+            self.requests.append(request)
+            if len(self.requests) > self.lose:
+                self.service.send_response(self.answer(request), header)
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.node.destroy_service(self.service)
