@@ -336,6 +336,64 @@ def test_fresh_goals_after_holding_catch_up_and_are_reported():
     assert core.state == bl.BridgeState.HOLDING and core.catching_up == []
 
 
+@pytest.mark.parametrize('seed', range(6))
+def test_reusing_a_passed_through_goal_gives_what_the_full_slew_step_gives(seed):
+    """
+    The shortcut (a target that passed through last cycle is not stepped again) is exact.
+
+    Two cores get the same goals, cycles, readings and changes: a moving gait, cycles with
+    no new goal (as after an early write), repeated messages, jumps, stalls that hold, turn
+    offsets and zero offsets that change, slew parameters that change.
+    """
+    import dataclasses
+    import random
+    from periwave_ros.core.bridge_core import _pass_through_key
+    rng = random.Random(seed)
+    cores = [core_at([0.3 * i for i in range(8)]), core_at([0.3 * i for i in range(8)])]
+    cores[1].reuse_pass_through = False
+    now, stamp, pose, skipped = 10.0, 10.0, [0.3 * i for i in range(8)], 0
+    for k in range(1500):
+        now += rng.choice((0.01, 0.01, 0.01, 0.0, 0.02, 0.004))
+        event = rng.random()
+        if event < 0.55:   # the gait moves on
+            stamp = now
+            pose = [a + rng.uniform(-0.04, 0.04) for a in pose]
+        elif event < 0.6:  # a jump
+            stamp = now
+            pose[rng.randrange(8)] += rng.choice((-1.0, 1.0)) * rng.uniform(0.2, 1.0)
+        elif event < 0.62:  # the sender stalls long enough to hold
+            now += 0.3
+        pose = [min(3.5, max(-3.5, a)) for a in pose]
+        change = rng.random()
+        for core in cores:
+            if change < 0.01:
+                core.status[NAMES[k % 8]].turn_offset += 4096
+            elif change < 0.02:
+                core.status[NAMES[k % 8]].zero_offset += 7
+            elif change < 0.025:
+                core.slew = bl.GoalSlew(catch_up_speed=random.Random(k).uniform(0.2, 2.0),
+                                        jump_threshold=0.1, period=0.01)
+            if event < 0.6 or random.Random(k).random() < 0.3:  # new, or the same one again
+                try:
+                    core.accept_goals(NAMES, pose, stamp=stamp, now=now,
+                                      velocities=[0.5] * 8)
+                except bl.GoalRefused:
+                    pass
+            if core.state == bl.BridgeState.HOLDING and k % 7 == 0:
+                core.torque_enabled(True)
+        if cores[0].state == bl.BridgeState.RUNNING:  # what the shortcut will skip
+            skipped += sum(not s.catching_up and s.passed_through == _pass_through_key(s)
+                           for s in cores[0].status.values())
+        results = [core.goals_for_cycle(now) for core in cores]
+        assert results[0][0] == results[1][0], k
+        assert str(results[0][1]) == str(results[1][1]), k
+        for name in NAMES:
+            left, right = (dataclasses.replace(c.status[name], passed_through=None)
+                           for c in cores)
+            assert left == right, (k, name)
+    assert skipped > 100  # the shortcut was taken (350-700 motor-cycles of 12 000)
+
+
 def test_cycle_stats_count_late_cycles():
     stats = bl.CycleStats()
     assert not stats.record(0.00, 0.002, 0.01)

@@ -51,6 +51,13 @@ class Event(NamedTuple):
 MIN_MISSES = 3  # reads in a row a servo must miss before it can be lost
 
 
+def _pass_through_key(motor_status: MotorStatus) -> tuple:
+    """Return what a slew step that passed the target through depends on."""
+    s = motor_status
+    return (s.target, s.target_stamp, s.target_velocity, s.goal_ticks, s.written_angle,
+            s.zero_offset, s.turn_offset)
+
+
 class BridgeCore:
     """Safety state and goal selection of the bridge (pure; the node does the I/O)."""
 
@@ -73,6 +80,9 @@ class BridgeCore:
         self.conflict = ''  # why goals are refused: another stack publishes motor_goals too
         self.slew = slew
         self._last_cycle: Optional[float] = None  # `now` of the last goals_for_cycle
+        # skip the slew step of a motor whose target passed through unchanged last time
+        # (False: every step computed, as the test of that shortcut compares)
+        self.reuse_pass_through = True
 
     # -- configuration ----------------------------------------------------------------------
     def set_limits(self, motors: Iterable[Motor]) -> None:
@@ -362,6 +372,12 @@ class BridgeCore:
 
     def _slew_goals(self, dt: float) -> None:
         for motor_status in self.status.values():
+            if self.reuse_pass_through and not motor_status.catching_up and (
+                    motor_status.passed_through == _pass_through_key(motor_status)):
+                # the same target as the last step, which passed it through, and nothing
+                # moved goal_ticks since: the step would pass it through to the same ticks
+                # (the cycle after an early write of the same goals, every cycle)
+                continue
             written = motor_status.written_goal
             if motor_status.target is None or written is None:
                 continue
@@ -377,6 +393,9 @@ class BridgeCore:
             motor_status.slewed_velocity = motor_status.target_velocity
             motor_status.goal_ticks = motor_status.angle_to_servo_ticks(angle)
             motor_status.written_angle = angle
+            motor_status.passed_through = (
+                _pass_through_key(motor_status)
+                if angle == motor_status.target and not motor_status.catching_up else None)
 
     @property
     def catching_up(self) -> List[str]:

@@ -77,6 +77,9 @@ class MotorStatus:
     slewed_velocity: float = 0.0  # its velocity [rad/s]
     written_angle: Optional[float] = None  # goal_ticks as the unrounded slewed angle [rad]
     catching_up: bool = False  # the written goal is slewing toward a goal that jumped
+    # what the last slew step passed through unchanged: (target, its stamp and velocity,
+    # goal_ticks, zero and turn offsets); while all are the same, the step would do it again
+    passed_through: Optional[tuple] = None
     hardware_error: int = 0
     alert: bool = False
     temperature_c: Optional[int] = None
