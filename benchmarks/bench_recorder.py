@@ -222,6 +222,9 @@ def bench_memory(node, executor, seconds, rate=1000):
     print(f'\n5. recorder memory at {rate} msg/s for {seconds:g} s after a 5 s warm-up')
     print(f'   RSS {rss[0] / 2**20:.1f} -> {rss[-1] / 2**20:.1f} MiB; growth {slope:.2f} bytes '
           f'per message (fit), {slope * rate * 3600 / 2**20:.1f} MiB per hour at this rate')
+    tenths = [rss[min(len(rss) - 1, round(k * (len(rss) - 1) / 10))] for k in range(11)]
+    print('   RSS at each tenth of the run [MiB]: '
+          + ' '.join(f'{r / 2**20:.1f}' for r in tenths))
     return slope
 
 

@@ -305,6 +305,9 @@ class TrialSession:
         reset = f'{o.twin_node}/reset'
         self._twin = any(name == reset for name, _ in self.node.get_service_names_and_types())
         if self._twin:
+            # made now, so its first call does not race discovery (a reset is sent once:
+            # a second one could land after the gait started)
+            self.node.wait_for_service(Trigger, reset, 10.0)
             self.out(f'twin found ({o.twin_node}): each trial starts with the robot placed at '
                      'the start' + (', its outcome is twin/climbed'
                                     if self.protocol.outcome == 'success_failure' else ''))
