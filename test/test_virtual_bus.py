@@ -1014,6 +1014,44 @@ def test_cycle_bytes():
     assert sync_cycle_bytes(8) == 54 + 22 + 168
 
 
+def test_a_paced_bus_never_puts_a_byte_on_the_line_before_the_wire_could_carry_it():
+    """
+    Paced at 57 600 bit/s, every byte of a Sync Read and of its 8 replies keeps to the wire.
+
+    The replies follow each other on the wire's timeline (a sleep's overshoot is not added
+    to each of them), and still no byte of them arrives before the request and the replies
+    ahead of it could have been carried.
+    """
+    baud = 57_600
+    byte_time = 10.0 / baud
+    with vb.VirtualBus(IDS, baud=baud, pace=True) as paced:
+        client = serial.Serial(paced.device_path, baud, timeout=0)
+        try:
+            params = (ct.STATE_BLOCK_START.to_bytes(2, 'little')
+                      + ct.STATE_BLOCK_LENGTH.to_bytes(2, 'little') + bytes(IDS))
+            request = vb.build_packet(vb.BROADCAST_ID, vb.SYNC_READ, params)
+            expected = len(IDS) * (11 + ct.STATE_BLOCK_LENGTH)
+            started = time.monotonic()
+            client.write(request)
+            arrivals, stream = [], b''
+            deadline = started + 2.0
+            while len(stream) < expected and time.monotonic() < deadline:
+                select.select([client.fileno()], [], [], 0.01)
+                chunk = client.read(4096)
+                if chunk:
+                    arrivals += [time.monotonic()] * len(chunk)
+                    stream += chunk
+        finally:
+            client.close()
+    assert len(stream) == expected
+    replies = vb.PacketParser().feed(stream)
+    assert [packet.dxl_id for packet, _ in replies] == list(IDS)
+    assert all(packet.crc_ok for packet, _ in replies)
+    for index, arrived in enumerate(arrivals):
+        on_wire = started + (len(request) + index + 1) * byte_time
+        assert arrived >= on_wire, (index, arrived - on_wire)
+
+
 @pytest.mark.parametrize('text, ids', [
     ('1-8', list(range(1, 9))), ('1,2,5', [1, 2, 5]), ('1-2, 7', [1, 2, 7]),
 ])

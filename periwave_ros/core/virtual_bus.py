@@ -117,6 +117,7 @@ from periwave_ros.core.vbus_framing import (  # noqa: F401
 
 _CLEAR_MULTI_TURN = bytes((0x01, 0x44, 0x58, 0x4C, 0x22))  # option 1 + 'DXL"'
 _TICK_S = 0.005  # background update period (watchdog, motion) without traffic
+_PACE_SLACK_S = 0.002  # a paced reply this far behind its wire time starts from now
 
 
 # --- The bus -------------------------------------------------------------------------------
@@ -472,10 +473,14 @@ class VirtualBus:
             if self.pace:
                 self._sleep_until(start + end * byte_time)
             replies = self._handle(packet, time.monotonic(), client_baud)
+            line = None  # paced: where the last status packet ends on the wire's timeline
             for delay, data in replies:  # delay: return delay (if paced) + injected latency
+                if self.pace:
+                    line = self._send(data, byte_time, delay, line)
+                    continue
                 if delay > 0.0:
                     time.sleep(delay)
-                self._send(data, byte_time)
+                self._write(data)
         if self.pace:
             self._line_free_at = max(self._line_free_at, start + len(chunk) * byte_time)
 
@@ -485,21 +490,34 @@ class VirtualBus:
         if remaining > 0.0:
             time.sleep(remaining)
 
-    def _send(self, data: bytes, byte_time: float) -> None:
-        if not self.pace:
-            self._write(data)
-            return
-        started = time.monotonic()
+    def _send(self, data: bytes, byte_time: float, delay: float,
+              line: Optional[float]) -> float:
+        """
+        Write a status packet paced at ``byte_time``; return where it ends on the wire.
+
+        It starts ``delay`` after the packet before it ends (``line``), or after now for the
+        first: the packets of one instruction follow each other on the wire's own timeline,
+        so the overshoot of a sleep delays a byte but is not added to every packet (8 replies
+        of a Sync Read took their wire time plus 8 overshoots). No byte is written before the
+        wire could have carried it. More than ``_PACE_SLACK_S`` behind (a stalled process),
+        the packet starts from now instead of in a burst.
+        """
+        now = time.monotonic()
+        begin = now + delay if line is None else line + delay
+        if begin < now - _PACE_SLACK_S:
+            begin = now
         sent = 0
         while sent < len(data):
-            elapsed = time.monotonic() - started
-            due = min(len(data), int(elapsed / byte_time))
+            elapsed = time.monotonic() - begin
+            due = min(len(data), int(elapsed / byte_time))  # bytes wholly on the wire by now
             if due > sent:
                 self._write(data[sent:due])
                 sent = due
             if sent < len(data):
                 time.sleep(max(0.0, (sent + 1) * byte_time - elapsed))
-        self._line_free_at = time.monotonic()
+        end = begin + len(data) * byte_time
+        self._line_free_at = max(self._line_free_at, end)
+        return end
 
     def _write(self, data: bytes) -> None:
         master = self._master_fd
