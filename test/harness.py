@@ -198,3 +198,9 @@ class ForgetfulServer:
         self._stop.set()
         self._thread.join(timeout=2.0)
         self.node.destroy_service(self.service)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc_info):
+        self.close()
