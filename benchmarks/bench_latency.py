@@ -123,7 +123,7 @@ def start_recorder_process(bags: str, domain_id: int):
 
 
 def run_layout(layout: str, seconds: float, domain_id: int, lead_s: float,
-               recorder_in: str = 'process') -> dict:
+               recorder_in: str = 'process', control_rate: float = 100.0) -> dict:
     """Run the stack with one layout; return the latency figures [ms]."""
     PROBE.__init__()
     args = SimpleNamespace(baud=1_000_000, return_delay_us=0.0, no_pace=False, world=None)
@@ -143,7 +143,7 @@ def run_layout(layout: str, seconds: float, domain_id: int, lead_s: float,
             Parameter('cycles', value=0)])
         kinematics = CableKinematicsNode(context=context)
         bridge = DynamixelBridgeNode(context=context, parameter_overrides=[
-            Parameter('port', value=port),
+            Parameter('port', value=port), Parameter('control_rate', value=control_rate),
             Parameter('calibration_file', value=os.path.join(scratch, 'calibration.yaml'))])
         bags = os.path.join(scratch, 'bags')
         if recorder_in == 'inline':
@@ -173,13 +173,15 @@ def run_layout(layout: str, seconds: float, domain_id: int, lead_s: float,
         reply = monitor.call(Trigger, '/gait_generator/start', Trigger.Request())
         time.sleep(2.5)  # the ramp-in, then measure the walking gait
         load_before = os.getloadavg()
+        bridge.stats = type(bridge.stats)(window=100000)  # the walking gait's cycles only
         PROBE.recording = True
         time.sleep(seconds)
         PROBE.recording = False
         load_after = os.getloadavg()
         cycles = bridge.stats
-        bridge_text = (f'bridge cycles {cycles.cycles}, late {cycles.missed}, cycle median '
-                       f'{cycles.median * 1e3:.2f} ms')
+        bridge_text = (f'bridge at {control_rate:g} Hz: cycles {cycles.cycles}, late '
+                       f'{cycles.missed} ({100 * cycles.missed / max(1, cycles.cycles):.2f} %), '
+                       f'cycle median {cycles.median * 1e3:.2f} ms')
     finally:
         spinners.shutdown(timeout_s=2.0)
         if bridge is not None:
@@ -243,13 +245,16 @@ def main(argv=None) -> int:
     parser.add_argument('--lead-ms', type=float, default=bringup.GAIT_LEAD_S * 1e3,
                         help='how long the gait ticks before the bridge cycle (default: '
                         "bringup's; 0: not aligned)")
+    parser.add_argument('--control-rate', type=float, default=100.0,
+                        help="the bridge's control_rate [Hz] (the gait stays at 100 Hz)")
     args = parser.parse_args(argv)
     instrument()
     print(f'bench_latency: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} '
-          f'(1 min) at the start; gait 100 Hz, bridge 100 Hz, paced 1 Mbit/s virtual bus')
+          f'(1 min) at the start; gait 100 Hz, bridge {args.control_rate:g} Hz, paced '
+          '1 Mbit/s virtual bus')
     for layout in args.layouts:
         print_result(run_layout(layout, args.seconds, args.domain_id, args.lead_ms * 1e-3,
-                                args.recorder))
+                                args.recorder, args.control_rate))
     return 0
 
 
