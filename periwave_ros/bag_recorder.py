@@ -28,7 +28,7 @@ from periwave_ros.core import recording as R
 from periwave_ros.core.bag import BagError, BagWriteError, BagWriter, new_bag_dir
 from periwave_ros.core.bag import parameter_snapshot
 from periwave_ros.core.bag import TRIAL_METADATA_NAME
-from periwave_ros.ros_main import run_node
+from periwave_ros.ros_main import run_node, ServiceCalls
 from periwave_ros.ros_params import NodeParameters
 from rcl_interfaces.srv import GetParameters, ListParameters
 import rclpy
@@ -90,7 +90,8 @@ class _Recorded:
         self.type_hash = type_hash
 
 
-RESEND_FIRST_NS = 500_000_000  # a snapshot request unanswered this long is sent again
+# a snapshot request unanswered this long is sent again (then twice as long, as ServiceCalls)
+RESEND_FIRST_NS = int(ServiceCalls.RESEND_FIRST_S * 1e9)
 
 
 class _Snapshot:

@@ -393,9 +393,9 @@ class BridgeCore:
             motor_status.slewed_velocity = motor_status.target_velocity
             motor_status.goal_ticks = motor_status.angle_to_servo_ticks(angle)
             motor_status.written_angle = angle
+            # not catching up means the step returned the target itself: passed through
             motor_status.passed_through = (
-                _pass_through_key(motor_status)
-                if angle == motor_status.target and not motor_status.catching_up else None)
+                None if motor_status.catching_up else _pass_through_key(motor_status))
 
     @property
     def catching_up(self) -> List[str]:
