@@ -12,10 +12,13 @@ every goal along its way, keyed by the stamp the gait gave it:
   (``PortHandler.writePort``; its 26 bytes then take 0.26 ms on a 1 Mbit/s wire).
 
 Each executor layout of bringup (``--layout``; the threaded ones with the gait's tick aligned
-2.5 ms before the bridge's cycle, as bringup does) runs in turn in one run, side by side, and
+2.5 ms before the bridge's cycle, as bringup does; ``bridge_process``, bringup's default, with
+the bridge in a process of its own, this script's ``--bridge-child``, which marks its points
+and its cycles and hands them back when it ends) runs in turn in one run, side by side, and
 prints p50 / p99 / p99.9 / max of each point from the stamp, the share of goals that missed
 the bridge cycle after them (a goal that arrives during a cycle waits for the next one), and
-the load average before and after. Figures, not a test: run it twice, report medians, and
+the load average before and after, the bridge's late cycles and the CPU of the processes.
+Figures, not a test: run it twice, report medians, and
 say that the machine was shared.
 
 Run: ``PYTHONPATH=. python benchmarks/bench_latency.py`` (about 30 s per layout), or
@@ -23,6 +26,7 @@ Run: ``PYTHONPATH=. python benchmarks/bench_latency.py`` (about 30 s per layout)
 """
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -35,6 +39,7 @@ from periwave_ros import bringup, trial_runner
 from periwave_ros.bag_recorder import BagRecorder
 from periwave_ros.cable_kinematics import CableKinematicsNode
 from periwave_ros.core import control_table as ct
+from periwave_ros.core.cycle_stats import CycleStats
 from periwave_ros.dynamixel_bridge import DynamixelBridgeNode
 from periwave_ros.gait_generator import GaitGeneratorNode
 import rclpy
@@ -111,6 +116,44 @@ def instrument() -> None:
     PortHandler.writePort = timed_write
 
 
+BRIDGE_CHILD = '--bridge-child'  # bench_latency.py --bridge-child OUT PARENT_PID --ros-args ..
+
+
+def bridge_child(argv) -> int:
+    """
+    Run the instrumented bridge of layout 'bridge_process' (bringup's bridge process, timed).
+
+    Marks 'bridge in' and 'bus' as :func:`instrument` does, and every control cycle (wall
+    time, duration, late); writes them to ``OUT`` (JSON) when it ends (SIGTERM), for the
+    parent to keep those of its measured window.
+    """
+    out, rest = argv[0], argv[1:]
+    instrument()
+    PROBE.recording = True
+    cycles = []
+    record = CycleStats.record
+
+    def timed_record(stats, start, duration, period):
+        late = record(stats, start, duration, period)
+        cycles.append((time.time(), duration, late))
+        return late
+
+    CycleStats.record = timed_record
+    try:
+        return bringup.run_bridge_child(rest)
+    finally:
+        with open(out, 'w') as handle:
+            json.dump({'bridge_in': PROBE.times['bridge_in'], 'bus': PROBE.times['bus'],
+                       'cycles': cycles}, handle)
+
+
+def process_cpu_s(pid: int) -> float:
+    """CPU time [s] a process has used (user + system), from /proc."""
+    with open(f'/proc/{pid}/stat') as handle:
+        fields = handle.read().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
 def percentile(ordered, fraction):
     return ordered[min(len(ordered) - 1, int(fraction * len(ordered)))]
 
@@ -130,10 +173,11 @@ def run_layout(layout: str, seconds: float, domain_id: int, lead_s: float,
     bus, port = bringup.start_virtual_servos(args)
     context = Context()
     rclpy.init(context=context, domain_id=domain_id)
-    spinners = bringup.Spinners(context)
+    in_process = layout != 'bridge_process'
+    spinners = bringup.Spinners(context, events=not in_process)  # as bringup does
     scratch = tempfile.mkdtemp(prefix='bench_latency_')
     nodes = []
-    bridge = recorder = recorder_process = None
+    bridge = recorder = recorder_process = bridge_process = None
     try:
         monitor = bringup.TrialMonitor(context)
         nodes.append(monitor)
@@ -142,23 +186,33 @@ def run_layout(layout: str, seconds: float, domain_id: int, lead_s: float,
             Parameter('frequency', value=bringup.BRISK_FREQUENCY),
             Parameter('cycles', value=0)])
         kinematics = CableKinematicsNode(context=context)
-        bridge = DynamixelBridgeNode(context=context, parameter_overrides=[
-            Parameter('port', value=port), Parameter('control_rate', value=control_rate),
-            Parameter('calibration_file', value=os.path.join(scratch, 'calibration.yaml'))])
+        calibration = os.path.join(scratch, 'calibration.yaml')
+        child_out = os.path.join(scratch, 'bridge_child.json')
+        if in_process:
+            bridge = DynamixelBridgeNode(context=context, parameter_overrides=[
+                Parameter('port', value=port), Parameter('control_rate', value=control_rate),
+                Parameter('calibration_file', value=calibration)])
+        else:
+            bridge_process = bringup.start_bridge_process(
+                port, args.baud, calibration,
+                ['--ros-args', '-p', f'control_rate:={float(control_rate)!r}'],
+                child=[sys.executable, os.path.abspath(__file__), BRIDGE_CHILD, child_out,
+                       str(os.getpid())])
         bags = os.path.join(scratch, 'bags')
         if recorder_in == 'inline':
             recorder = BagRecorder(context=context, parameter_overrides=[
                 Parameter('output_dir', value=bags)])
         else:
             recorder_process = start_recorder_process(bags, domain_id)
-        nodes += [gait, kinematics, bridge] + ([recorder] if recorder is not None else [])
-        bridge.start()
+        nodes += [gait, kinematics] + [n for n in (bridge, recorder) if n is not None]
+        if bridge is not None:
+            bridge.start()
         bringup.spin_stack(spinners, gait=gait, kinematics=kinematics, bridge=bridge,
                            recorder=recorder, layout=layout)
         if recorder is not None:
             recorder.start_recording()
-        bringup.wait_for(lambda: monitor.bridge_state not in (None, 'starting'), 10,
-                         'the bridge')
+        bringup.wait_for(lambda: monitor.bridge_state not in (None, 'starting'),
+                         bringup.BRIDGE_PROCESS_START_S, 'the bridge')
         for srv, name, request in (
                 (Trigger, '/dynamixel_bridge/capture_calibration', Trigger.Request()),
                 (SetBool, '/dynamixel_bridge/enable_torque', SetBool.Request(data=True))):
@@ -168,24 +222,33 @@ def run_layout(layout: str, seconds: float, domain_id: int, lead_s: float,
         bringup.wait_for(lambda: monitor.near_neutral(gait.generator.neutral()), 20,
                          'the neutral pose')
         lead = None
-        if lead_s > 0.0 and layout != 'single':  # as bringup does
+        if lead_s > 0.0 and layout not in ('single', 'bridge_process'):  # as bringup does
             lead = bringup.align_gait_to_bridge(gait, bridge, lead_s)
         reply = monitor.call(Trigger, '/gait_generator/start', Trigger.Request())
         time.sleep(2.5)  # the ramp-in, then measure the walking gait
         load_before = os.getloadavg()
-        bridge.stats = type(bridge.stats)(window=100000)  # the walking gait's cycles only
+        if bridge is not None:
+            bridge.stats = type(bridge.stats)(window=100000)  # the walking gait's cycles only
+        pids = [os.getpid()] + ([bridge_process.pid] if bridge_process is not None else [])
+        cpu_before = [process_cpu_s(pid) for pid in pids]
+        window = (time.time(), None)
         PROBE.recording = True
         time.sleep(seconds)
         PROBE.recording = False
+        window = (window[0], time.time())
+        cpu = [(process_cpu_s(pid) - before) / seconds for pid, before in zip(pids, cpu_before)]
         load_after = os.getloadavg()
-        cycles = bridge.stats
-        bridge_text = (f'bridge at {control_rate:g} Hz: cycles {cycles.cycles}, late '
-                       f'{cycles.missed} ({100 * cycles.missed / max(1, cycles.cycles):.2f} %), '
-                       f'cycle median {cycles.median * 1e3:.2f} ms')
+        if bridge is not None:
+            cycles = bridge.stats
+            late, durations = cycles.missed, sorted(cycles.durations)
     finally:
         spinners.shutdown(timeout_s=2.0)
         if bridge is not None:
             bridge.close()
+        if bridge_process is not None:
+            problem = bringup.stop_bridge_process(bridge_process)
+            if problem is not None:
+                print(f'[ERROR] {problem}', file=sys.stderr)
         if recorder is not None:
             recorder.close()
         for node in nodes:
@@ -194,6 +257,21 @@ def run_layout(layout: str, seconds: float, domain_id: int, lead_s: float,
         bringup.stop_virtual_servos(bus)
         if recorder_process is not None:
             trial_runner.stop_recorder_process(recorder_process)
+    if bridge_process is not None:  # the child's marks and cycles, of the measured window
+        with open(child_out) as handle:
+            child = json.load(handle)
+        for point in ('bridge_in', 'bus'):
+            PROBE.times[point] = {int(stamp): when for stamp, when in child[point].items()}
+        inside = [(duration, was_late) for when, duration, was_late in child['cycles']
+                  if window[0] <= when <= window[1]]
+        late, durations = sum(1 for _, was_late in inside if was_late), sorted(
+            duration for duration, _ in inside)
+    count = len(durations)
+    bridge_text = (f'bridge at {control_rate:g} Hz: cycles {count}, late {late} '
+                   f'({100 * late / max(1, count):.2f} %), cycle median '
+                   f'{1e3 * percentile(durations, 0.5) if durations else 0.0:.2f} ms; CPU '
+                   + ('of the process' if in_process else 'of the stack, of the bridge')
+                   + ' ' + ', '.join(f'{100 * share:.0f} %' for share in cpu))
     return summarize(layout, lead, load_before, load_after, bridge_text)
 
 
@@ -247,7 +325,11 @@ def main(argv=None) -> int:
                         "bringup's; 0: not aligned)")
     parser.add_argument('--control-rate', type=float, default=100.0,
                         help="the bridge's control_rate [Hz] (the gait stays at 100 Hz)")
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == [BRIDGE_CHILD]:
+        return bridge_child(argv[1:])
     args = parser.parse_args(argv)
+    os.environ['ROS_DOMAIN_ID'] = str(args.domain_id)  # for the bridge process too
     instrument()
     print(f'bench_latency: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} '
           f'(1 min) at the start; gait 100 Hz, bridge {args.control_rate:g} Hz, paced '

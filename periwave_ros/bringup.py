@@ -3,11 +3,11 @@ bringup: the main job. The whole stack in one process, a trial of N cycles, a su
 
 By default it starts a virtual Protocol 2.0 servo bus (8 axes, four 2XL430-W250T units, wire
 pacing at 1 Mbps, in a process of its own), or uses a real U2D2 port with ``--port``. It runs
-``gait_generator``, ``cable_kinematics`` and ``dynamixel_bridge`` on one executor
-(``--layout`` offers others: see :func:`spin_stack`) and ``bag_recorder`` in a process of its
-own (as ``ros2 bag record`` would be), calibrates the virtual robot at its power-up pose,
-enables
-torque through the bridge's own service, walks the gait for ``--cycles`` cycles through
+``dynamixel_bridge`` in a process of its own (as ``ros2 run`` would), ``gait_generator`` and
+``cable_kinematics`` on one executor of its own process (``--layout`` offers others: see
+:func:`spin_stack`) and ``bag_recorder`` in a process of its own (as ``ros2 bag record``
+would be), calibrates the virtual robot at its power-up pose, enables torque through the
+bridge's own service, walks the gait for ``--cycles`` cycles through
 ``/gait_generator/start``, waits for the ``finished`` state (neutral pose), turns torque
 off, closes the bag and prints: cycles run, per-joint tracking error (``joint_states`` against
 ``joint_targets``), bridge cycle times, and faults. Exit status 0 only if all of that went
@@ -20,9 +20,10 @@ nodes, or publishers of ``joint_targets`` / ``motor_goals``): each bridge would 
 gaits. ``--allow-shared-domain`` overrides that. While the trial runs, a second publisher of
 those topics, or a second gait_generator, cable_kinematics or dynamixel_bridge, is a fault.
 
-The virtual bus process runs in a session of its own, so a terminal's Ctrl-C reaches bringup
-alone, which turns torque off through the bridge and then stops the bus; the bus also ends
-when bringup dies (SIGKILL included).
+The virtual bus and bridge processes run in sessions of their own, so a terminal's Ctrl-C
+reaches bringup alone, which turns torque off through the bridge and then stops the bridge
+(whose exit path turns torque off again and confirms it) and then the bus; both also end
+when bringup dies (SIGKILL included), the bridge through its own exit path.
 """
 
 import argparse
@@ -55,7 +56,8 @@ from periwave_ros.ros_graph import unrecorded
 from periwave_ros.ros_main import ServiceCalls, STARTUP_ERRORS, StopSignals
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import Executor, SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -78,6 +80,8 @@ NAMES_WAIT_S = 1.5
 MOTOR_PATH_TOPICS = ('joint_targets', 'motor_goals')
 # nodes of the motor path: a second one in the domain drives (or follows) our motors
 MOTOR_PATH_NODES = ('gait_generator', 'cable_kinematics', 'dynamixel_bridge')
+# the part of the motor path that makes goals (bringup runs them in its own process)
+GOAL_SOURCES = ('gait_generator', 'cable_kinematics') + MOTOR_PATH_TOPICS
 # every node a periwave stack brings up: any of them in the domain before we start is another
 # stack (or a replay) that we refuse to share the domain with
 STACK_NODES = MOTOR_PATH_NODES + ('bag_recorder', 'bag_player', 'bringup')
@@ -95,6 +99,10 @@ class ArgError(ValueError):
 
 class DomainError(RuntimeError):
     """Another periwave stack shares the ROS domain; the message says what was found."""
+
+
+class BridgeProcessEnded(RuntimeError):
+    """The bridge process ended before it came up; its own [FATAL] line above says why."""
 
 
 MONITOR_SERVICES = (
@@ -115,6 +123,10 @@ class TrialMonitor(Node):
         self.faults: List[str] = []
         self.cycles = 0
         self.last_measured = {}
+        # the bridge's own figures (its diagnostics, 1-2 Hz), and when they last came
+        self.bridge_figures: Dict[str, str] = {}
+        self.bridge_figures_at: Optional[float] = None
+        self._processes: List[Tuple[str, subprocess.Popen]] = []
         self.create_subscription(JointState, 'joint_targets', self._on_target, 50)
         self.create_subscription(JointState, 'joint_states', self._on_measured, 50)
         self.create_subscription(JointState, 'gait_phase', self._on_phase, 50)
@@ -218,8 +230,25 @@ class TrialMonitor(Node):
         if msg.data in TRIAL_FAULT_STATES:  # the bare state name (msg_docs/bridge_state.md)
             self.faults.append(f'bridge_state {msg.data}')
 
+    def watch_process(self, what: str, process: subprocess.Popen,
+                      period_s: float = 0.2) -> None:
+        """Make the end of ``process`` (a part of the stack: ``what``) a fault of the trial."""
+        if not self._processes:
+            self.create_timer(period_s, self._check_processes)
+        self._processes.append((what, process))
+
+    def _check_processes(self) -> None:
+        for what, process in list(self._processes):
+            status = process.poll()
+            if status is not None:
+                self._processes.remove((what, process))
+                self.faults.append(f'the {what} process ended (exit status {status})')
+
     def _on_diagnostics(self, msg):
         for status in msg.status:
+            if status.name == BRIDGE_DIAGNOSTICS:
+                self.bridge_figures = {value.key: value.value for value in status.values}
+                self.bridge_figures_at = time.monotonic()
             if status.level >= DiagnosticStatus.ERROR:
                 text = f'{status.name}: {status.message}'
                 if text not in self.faults:
@@ -262,12 +291,14 @@ def parse_args(argv):
                         help='seconds the servos may take to reach the neutral pose')
     parser.add_argument('--timeout', type=float, default=None,
                         help='give up after this many seconds (default: the trial length + 30 s)')
-    parser.add_argument('--layout', choices=LAYOUTS, default='single',
-                        help="executor threads: 'single' (default: one executor for every "
-                        "node, measured best on a loaded 2-core machine), 'bridge_alone' (the "
-                        "bridge on a thread of its own, its cycle 2.5 ms after the gait's tick) "
-                        "or 'motor_path' (gait, kinematics and bridge on one thread, aligned "
-                        'the same way); benchmarks/bench_latency.py compares them')
+    parser.add_argument('--layout', choices=LAYOUTS, default='bridge_process',
+                        help="where the nodes spin: 'bridge_process' (default: the bridge in a "
+                        'process of its own, the other nodes on one EventsExecutor; measured '
+                        "best on this 2-core machine), 'single' (every node on one "
+                        "executor of this process), 'bridge_alone' (the bridge on a thread of "
+                        "its own, its cycle 2.5 ms after the gait's tick) or 'motor_path' "
+                        '(gait, kinematics and bridge on one thread, aligned the same way); '
+                        'benchmarks/bench_latency.py compares them')
     parser.add_argument('--allow-shared-domain', action='store_true',
                         help='start even if another periwave stack is in this ROS_DOMAIN_ID '
                         '(each bridge then follows every gait: use a domain of its own)')
@@ -384,12 +415,13 @@ def check_domain(monitor: TrialMonitor, *, allow: bool,
         text = '; '.join(found)
         if found and first_seen is None:
             first_seen = now
-        if motor_seen is None and any(n in text for n in MOTOR_PATH_NODES + MOTOR_PATH_TOPICS):
+        if motor_seen is None and any(n in text for n in GOAL_SOURCES):
             motor_seen = now
         # the rest of the other stack, and the node names, follow its first endpoint by a
-        # moment: listen a little longer, to say all that is there. A recorder or a player
-        # alone may be the first seen of a stack whose motor path is another participant:
-        # then listen on, and count the moment from the motor path's first endpoint
+        # moment: listen a little longer, to say all that is there. A recorder, a player or a
+        # bridge alone may be the first seen of a stack whose gait is another participant
+        # (bringup runs the bridge and the recorder in processes of their own): then listen
+        # on, and count the moment from the first endpoint of the goals' source
         since = now - (motor_seen if motor_seen is not None else first_seen or now)
         settled = bool(found) and (motor_seen is not None or now >= deadline) \
             and since > SETTLE_S
@@ -437,7 +469,11 @@ def wait_for(predicate, timeout, what, *, monitor: Optional['TrialMonitor'] = No
         time.sleep(0.02)
 
 
-LAYOUTS = ('single', 'bridge_alone', 'motor_path')
+LAYOUTS = ('single', 'bridge_alone', 'motor_path', 'bridge_process')
+BRIDGE_CHILD = '--bridge-child'  # python -m periwave_ros.bringup --bridge-child PID --ros-args ..
+BRIDGE_PROCESS_START_S = 30.0  # imports, DDS and the bridge's start-up (ping, profiles), loaded
+BRIDGE_PROCESS_STOP_S = 10.0  # its exit path: torque off confirmed by every servo, port closed
+BRIDGE_DIAGNOSTICS = 'dynamixel_bridge: bus'  # the status with its cycle figures
 # the gait ticks this long before the bridge's control cycle: time for the targets to pass the
 # kinematics and reach the bridge (about 1 ms here), so the cycle writes goals stamped
 # GAIT_LEAD_S before, not up to a period before
@@ -448,28 +484,50 @@ RECORDER_CALL_S = 30.0  # the recorder process starts (imports, DDS) within this
 
 
 class Spinners:
-    """Executor threads of one context: each group of nodes spins on a thread of its own."""
+    """
+    Executor threads of one context: each group of nodes spins on a thread of its own.
 
-    def __init__(self, context: Context):
+    ``events``: rclpy's EventsExecutor instead of the SingleThreadedExecutor. The latter
+    rebuilds the wait set of every entity of its nodes on each wake-up (0.3-0.7 ms here for
+    bringup's nodes, at about a thousand wake-ups a second with the bridge at 200 Hz); the
+    former waits on events from the middleware and costs a third of the CPU for the same
+    nodes. It is rclpy's experimental executor and it does not consult callback groups, so
+    it spins only nodes without a :class:`~periwave_ros.thread_intake.ThreadIntake` (not the
+    bridge): ``--layout bridge_process``.
+    """
+
+    def __init__(self, context: Context, events: bool = False):
         self._context = context
-        self._executors: Dict[str, SingleThreadedExecutor] = {}
+        self._events = events
+        self._executors: Dict[str, Executor] = {}
         self._threads: List[threading.Thread] = []
         self._stop = threading.Event()
 
     def spin(self, name: str, nodes: Sequence[Node]) -> None:
-        """Add ``nodes`` to the executor ``name``, starting its thread if it is new."""
+        """
+        Add ``nodes`` to the executor ``name``, starting its thread if it is new.
+
+        An EventsExecutor takes its nodes before its thread starts (whether it may be given
+        a node while it spins is not documented): one call per name.
+        """
         executor = self._executors.get(name)
-        if executor is None:
-            executor = SingleThreadedExecutor(context=self._context)
-            self._executors[name] = executor
-            thread = threading.Thread(target=self._spin, args=(executor,), name=name,
-                                      daemon=True)
-            self._threads.append(thread)
-            thread.start()
+        if executor is not None:
+            if self._events:
+                raise ValueError(f'executor {name!r} spins already: an EventsExecutor takes '
+                                 'its nodes before it starts')
+            for node in nodes:
+                executor.add_node(node)
+            return
+        kind = EventsExecutor if self._events else SingleThreadedExecutor
+        executor = kind(context=self._context)
+        self._executors[name] = executor
         for node in nodes:
             executor.add_node(node)
+        thread = threading.Thread(target=self._spin, args=(executor,), name=name, daemon=True)
+        self._threads.append(thread)
+        thread.start()
 
-    def _spin(self, executor: SingleThreadedExecutor) -> None:
+    def _spin(self, executor: Executor) -> None:
         # not executor.spin(): shutdown() would destroy the executor under a running callback
         while not self._stop.is_set() and self._context.ok():
             executor.spin_once(timeout_sec=SPIN_POLL_S)
@@ -502,9 +560,15 @@ def spin_stack(spinners: Spinners, *, gait: Node, kinematics: Node, bridge: Node
     2-core machine (benchmarks/bench_latency.py, load 5-8) they were worse than 'single':
     the threads share one GIL, the bridge's cycle grows from ~5.5 to ~8 ms and goals queue
     behind it. Hence 'single' stays the default; the others are there to measure on a
-    quieter machine, or once the bridge's cycle leaves the GIL.
+    quieter machine, or once the bridge's cycle leaves the GIL. 'bridge_process': the bridge
+    is not in this process (:func:`start_bridge_process`), its control thread shares a GIL
+    with none of these; gait and kinematics spin on a thread of their own (an EventsExecutor
+    when ``spinners`` has them: :class:`Spinners`).
     """
     others = [recorder] if recorder is not None else []
+    if layout == 'bridge_process':  # the bridge runs elsewhere: start_bridge_process
+        spinners.spin('motor_path', [gait, kinematics] + others)
+        return
     if layout == 'single':
         spinners.spin('watch', [gait, kinematics, bridge] + others)
         return
@@ -515,6 +579,66 @@ def spin_stack(spinners: Spinners, *, gait: Node, kinematics: Node, bridge: Node
     else:
         spinners.spin('motor_path', [gait, kinematics, bridge])
     spinners.spin('watch', others)
+
+
+def start_bridge_process(port: str, baud: int, calibration_file: Optional[str],
+                         ros_args: Optional[List[str]] = None,
+                         child: Optional[List[str]] = None) -> subprocess.Popen:
+    """
+    Start ``dynamixel_bridge`` in a process of its own (``--layout bridge_process``).
+
+    The node is the one ``ros2 run periwave_ros dynamixel_bridge`` starts (autostart: it opens
+    the port and pings before it spins), with bringup's ``--ros-args`` (remappings, a
+    control_rate) and then the port, baud rate and calibration file bringup chose. Its own
+    session, as the virtual bus: a terminal's Ctrl-C reaches bringup alone, which turns torque
+    off through the bridge's service and then stops it (:func:`stop_bridge_process`); it also
+    ends when bringup dies (SIGTERM from the kernel, SIGKILL of bringup included), and its own
+    exit path turns torque off then. ``child``: the command before the ROS arguments (a
+    benchmark's instrumented bridge); by default this module's ``--bridge-child``.
+    """
+    ros_args = list(ros_args or [])
+    extra = ros_args[ros_args.index('--ros-args'):] if '--ros-args' in ros_args else []
+    params = ['--ros-args', '-p', f'port:={port}', '-p', f'baud_rate:={int(baud)}']
+    if calibration_file is not None:
+        params += ['-p', f'calibration_file:={calibration_file}']
+    if child is None:
+        child = [sys.executable, '-m', 'periwave_ros.bringup', BRIDGE_CHILD, str(os.getpid())]
+    command = list(child) + extra + params
+    return subprocess.Popen(command, start_new_session=True)
+
+
+def stop_bridge_process(process: subprocess.Popen,
+                        timeout_s: float = BRIDGE_PROCESS_STOP_S) -> Optional[str]:
+    """
+    Stop the bridge process (SIGTERM: its exit path turns torque off); None if it ended well.
+
+    Otherwise the problem, for the caller to print: a non-zero exit status, or a process that
+    had to be killed after ``timeout_s`` (its torque off then is not confirmed).
+    """
+    if process.poll() is None:
+        process.terminate()
+    try:
+        status = process.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+        return f'the bridge process did not stop within {timeout_s:g} s and was killed'
+    if status != 0:
+        return f'the bridge process ended with exit status {status}'
+    return None
+
+
+def run_bridge_child(argv: List[str]) -> int:
+    """Run the bridge process of :func:`start_bridge_process` (``PARENT_PID --ros-args ...``)."""
+    from periwave_ros import dynamixel_bridge
+    from periwave_ros.virtual_servos import exit_with_parent
+    if not exit_with_parent(int(argv[0])):
+        return 0
+    try:
+        dynamixel_bridge.main(['dynamixel_bridge'] + argv[1:])
+    except SystemExit as done:
+        return done.code or 0
+    return 0
 
 
 def _timer_with_period(node: Node, period_s: float):
@@ -563,8 +687,9 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
     rclpy.init(args=ros_args, context=context, signal_handler_options=SignalHandlerOptions.NO)
     bus = None
     nodes = []
-    spinners = Spinners(context)
+    spinners = Spinners(context, events=args.layout == 'bridge_process')
     bridge = None
+    bridge_process = None
     bag_path = None
     scratch = None
     status = 1
@@ -593,21 +718,27 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
         kinematics = CableKinematicsNode(context=context)
         nodes.append(kinematics)
         bridge_params = [Parameter('port', value=port), Parameter('baud_rate', value=args.baud)]
+        calibration = None
         if bus is not None:
             # the virtual robot's calibration lives and dies with it: never in the lab's
             # calibration file, which the real robot's next start-up reads
             scratch = tempfile.mkdtemp(prefix='periwave_virtual_')
-            bridge_params.append(Parameter('calibration_file',
-                                           value=os.path.join(scratch, 'calibration.yaml')))
-        bridge = DynamixelBridgeNode(context=context, parameter_overrides=bridge_params)
-        nodes.append(bridge)
+            calibration = os.path.join(scratch, 'calibration.yaml')
+            bridge_params.append(Parameter('calibration_file', value=calibration))
+        if args.layout == 'bridge_process':
+            bridge_process = start_bridge_process(port, args.baud, calibration, ros_args)
+            monitor.watch_process('dynamixel_bridge', bridge_process)
+        else:
+            bridge = DynamixelBridgeNode(context=context, parameter_overrides=bridge_params)
+            nodes.append(bridge)
         if protocol is not None or not args.no_record:
             # the recorder runs in a process of its own, as rosbag2 would: its start (a
             # subscription per topic) and every message it records (the pose at the mocap
             # rate, the twin's topics) then cost this process's threads, the bridge's control
             # thread among them, nothing
             recorder_process = trial_runner.start_recorder_process(args.bag_dir, ros_args)
-        bridge.start()  # opens the port, pings, aligns goals; raises BridgeStartupError
+        if bridge is not None:
+            bridge.start()  # opens the port, pings, aligns goals; raises BridgeStartupError
         spin_stack(spinners, gait=gait, kinematics=kinematics, bridge=bridge,
                    recorder=None, layout=args.layout)  # it records in its own process
         if not args.allow_shared_domain:
@@ -618,8 +749,14 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
             print(f'recording to {bag_path}')
             wait_recorded(monitor)
 
-        wait_for(lambda: monitor.bridge_state is not None
-                 and monitor.bridge_state != 'starting', 10,
+        def bridge_up() -> bool:
+            if bridge_process is not None and bridge_process.poll() is not None:
+                raise BridgeProcessEnded(
+                    f'the bridge process ended with exit status {bridge_process.returncode} '
+                    'before it came up: nothing was moved')
+            return monitor.bridge_state is not None and monitor.bridge_state != 'starting'
+
+        wait_for(bridge_up, 10 if bridge_process is None else BRIDGE_PROCESS_START_S,
                  'the bridge to come up', monitor=monitor)
         if bus is not None:
             # the virtual robot powers up at its reference pose, wherever its encoders are:
@@ -640,7 +777,7 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
         # from the held position at goal_catch_up_speed)
         wait_for(lambda: monitor.near_neutral(gait.generator.neutral()), args.homing_timeout,
                  'the servos to reach the neutral pose', monitor=monitor)
-        if args.layout != 'single':
+        if bridge is not None and args.layout != 'single':
             lead = align_gait_to_bridge(gait, bridge)
             if lead is not None:
                 print(f'goal path: the gait ticks {lead * 1e3:.1f} ms before each bridge cycle')
@@ -683,6 +820,9 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
     except BridgeStartupError as error:
         print(f'[FATAL] the bridge cannot start: {error}', file=sys.stderr)
         status = 2
+    except BridgeProcessEnded as error:
+        print(f'bringup: {error}', file=sys.stderr)  # one [FATAL] line: the bridge's own
+        status = 2
     except STARTUP_ERRORS + (DuplicateNodeError,) as error:
         print(f'[FATAL] {error}', file=sys.stderr)
         status = 2
@@ -693,7 +833,8 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
         stop.hold()  # a second Ctrl-C must not cut the torque-off below short
         interrupted = str(error) or 'Ctrl-C'
         status = 130
-        if bridge is not None and spinners.alive():
+        if spinners.alive() and (bridge is not None or (
+                bridge_process is not None and bridge_process.poll() is None)):
             # through the bridge's service, so the line printed below says what it confirmed
             _, torque_text = torque_off(monitor)
     finally:
@@ -703,6 +844,12 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
         spinners.shutdown(timeout_s=2.0)
         if bridge is not None:
             bridge.close()  # torque off first, port released (idempotent)
+        if bridge_process is not None:  # before the bus stops: its exit path turns torque off
+            ended = bridge_process.poll() is not None  # a start-up failure, said above
+            problem = stop_bridge_process(bridge_process)
+            if problem is not None and not ended:
+                print(f'[ERROR] {problem}', file=sys.stderr)
+                status = status or 1
         if recorder_process is not None:
             trial_runner.stop_recorder_process(recorder_process)  # closes its bag cleanly
         if scratch is not None:
@@ -801,7 +948,8 @@ def stop_virtual_servos(process: subprocess.Popen) -> None:
         process.stdout.close()
 
 
-def print_summary(monitor: TrialMonitor, bridge: DynamixelBridgeNode, bag_path, args) -> None:
+def print_summary(monitor: TrialMonitor, bridge: Optional[DynamixelBridgeNode], bag_path,
+                  args) -> None:
     """Print the trial summary: cycles, tracking error, bridge timing, faults, bag."""
     print('\n== trial summary')
     print(f'cycles run: {monitor.cycles} of {args.cycles}')
@@ -809,10 +957,13 @@ def print_summary(monitor: TrialMonitor, bridge: DynamixelBridgeNode, bag_path, 
     print(f'  {"joint":<16} {"rms":>9} {"max":>9}  samples')
     for name, unit, rms, peak, count in monitor.tracking.rows():
         print(f'  {name:<16} {rms:>7.3f} {unit:<3} {peak:>7.3f} {unit:<3} {count}')
-    stats = bridge.stats
-    print(f'bridge cycles: {stats.cycles}, missed {stats.missed}; cycle time median '
-          f'{stats.median * 1e3:.2f} ms, p99 {stats.percentile(0.99) * 1e3:.2f} ms, '
-          f'max {stats.maximum * 1e3:.2f} ms')
+    if bridge is not None:
+        stats = bridge.stats
+        print(f'bridge cycles: {stats.cycles}, missed {stats.missed}; cycle time median '
+              f'{stats.median * 1e3:.2f} ms, p99 {stats.percentile(0.99) * 1e3:.2f} ms, '
+              f'max {stats.maximum * 1e3:.2f} ms')
+    else:
+        print(bridge_process_figures(monitor))
     print('faults: ' + ('; '.join(monitor.faults) if monitor.faults else 'none'))
     if len(monitor.poses) > 1 and monitor.cycles:
         dx = monitor.poses[-1][0] - monitor.poses[0][0]
@@ -823,9 +974,32 @@ def print_summary(monitor: TrialMonitor, bridge: DynamixelBridgeNode, bag_path, 
         print(f'bag: {bag_path}  (bag_tool info {bag_path})')
 
 
+def bridge_process_figures(monitor: TrialMonitor, fresh_s: float = 2.5) -> str:
+    """
+    Return the summary line of a bridge in its own process, from its next diagnostics.
+
+    Waits up to ``fresh_s`` for diagnostics newer than the call (the bridge publishes them at
+    1-2 Hz), so the figures cover the trial to its end; else says how old the last ones are.
+    """
+    asked = time.monotonic()
+    wait_for(lambda: (monitor.bridge_figures_at or 0.0) > asked, fresh_s, '', quiet=True)
+    figures = monitor.bridge_figures
+    if not figures:
+        return 'bridge cycles: unknown (no diagnostics from the bridge process)'
+    age = '' if monitor.bridge_figures_at > asked else (
+        f' (its diagnostics of {time.monotonic() - monitor.bridge_figures_at:.1f} s ago)')
+    return (f'bridge cycles: {figures.get("cycles", "?")}, missed '
+            f'{figures.get("missed_cycles", "?")}; cycle time median '
+            f'{float(figures.get("cycle_time_median_ms", "nan")):.2f} ms, p99 '
+            f'{float(figures.get("cycle_time_p99_ms", "nan")):.2f} ms, max '
+            f'{float(figures.get("cycle_time_max_ms", "nan")):.2f} ms{age}')
+
+
 def main(argv=None) -> int:
     """Run the main job; exit status 0 when the trial ran as asked."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == [BRIDGE_CHILD]:  # the bridge of --layout bridge_process
+        return run_bridge_child(argv[1:])
     # progress lines in time and whole, between the nodes' log lines, also through a pipe
     # (``bringup | tee trial.log``): a block-buffered stdout split them mid-line
     if hasattr(sys.stdout, 'reconfigure'):

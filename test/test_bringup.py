@@ -16,6 +16,8 @@ import uuid
 
 from conftest import _claim_domain_id
 from periwave_ros import bringup as bringup_module
+from periwave_ros.core import control_table as ct
+from periwave_ros.core.virtual_bus import VirtualBus
 import pytest
 import rclpy
 from rclpy.context import Context
@@ -181,14 +183,16 @@ def test_option_checks_use_the_specs_of_the_nodes():
 
 # -- the virtual bus process dies with bringup ------------------------------------------------
 
-def test_sigkill_of_bringup_takes_the_virtual_bus_with_it(tmp_path):
+def test_sigkill_of_bringup_takes_the_virtual_bus_and_the_bridge_with_it(tmp_path):
     env = fresh_domain_env()
     mark = env['PERIWAVE_TEST_MARK']
     process = start_bringup(tmp_path, '--no-record', env=env)
     try:
-        read_until(process, 'virtual servo bus')
-        bus = [pid for pid in marked_processes(mark) if pid != process.pid]
-        assert len(bus) == 1, f'expected one virtual bus process, found {bus}'
+        read_until(process, 'torque on:')
+        children = [describe([pid])[0] for pid in marked_processes(mark) if pid != process.pid]
+        assert len(children) == 2, f'expected the virtual bus and the bridge: {children}'
+        assert any('virtual_servos' in row for row in children), children
+        assert any(bringup_module.BRIDGE_CHILD in row for row in children), children
         process.kill()
         process.wait(timeout=10)
         left = wait_gone(mark, timeout=10.0)
@@ -197,6 +201,38 @@ def test_sigkill_of_bringup_takes_the_virtual_bus_with_it(tmp_path):
         process.kill()
         kill_marked(mark)  # first: an orphan would hold the output pipe open
         process.communicate(timeout=10)
+
+
+def test_sigkill_of_bringup_mid_trial_leaves_every_servo_with_torque_off(tmp_path):
+    # a real robot's bus outlives bringup: here a virtual bus of the test's own, on --port.
+    # The bridge runs in a process of its own; the kernel ends it with bringup (SIGTERM) and
+    # its exit path turns torque off. (A bridge inside bringup's process died with it and
+    # left every servo holding with torque on.)
+    bus = VirtualBus(list(range(1, 9))).start()
+    env = fresh_domain_env(HOME=str(tmp_path))  # no lab calibration file of this machine
+    mark = env['PERIWAVE_TEST_MARK']
+    process = start_bringup(tmp_path, '--no-record', '--cycles', '5', '--port',
+                            bus.device_path, env=env)
+    try:
+        read_until(process, 'walking')
+        assert [bus.axis(i).register(ct.TORQUE_ENABLE) for i in bus.ids] == [1] * 8
+        process.kill()
+        process.wait(timeout=10)
+        deadline = time.monotonic() + 15.0
+        torque = None
+        while time.monotonic() < deadline:
+            torque = [bus.axis(i).register(ct.TORQUE_ENABLE) for i in bus.ids]
+            if torque == [0] * 8:
+                break
+            time.sleep(0.05)
+        assert torque == [0] * 8, f'torque after SIGKILL of bringup: {torque}'
+        left = wait_gone(mark, timeout=10.0)
+        assert left == [], f'orphaned after SIGKILL of bringup: {describe(left)}'
+    finally:
+        process.kill()
+        kill_marked(mark)
+        process.communicate(timeout=10)
+        bus.close()
 
 
 # -- SIGINT and SIGTERM end every node executable cleanly ---------------------------------------
