@@ -690,6 +690,7 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
     spinners = Spinners(context, events=args.layout == 'bridge_process')
     bridge = None
     bridge_process = None
+    bridge_came_up = False
     bag_path = None
     scratch = None
     status = 1
@@ -758,6 +759,7 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
 
         wait_for(bridge_up, 10 if bridge_process is None else BRIDGE_PROCESS_START_S,
                  'the bridge to come up', monitor=monitor)
+        bridge_came_up = True
         if bus is not None:
             # the virtual robot powers up at its reference pose, wherever its encoders are:
             # take that as the calibration, as a lab does once with the robot held straight
@@ -845,9 +847,16 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
         if bridge is not None:
             bridge.close()  # torque off first, port released (idempotent)
         if bridge_process is not None:  # before the bus stops: its exit path turns torque off
-            ended = bridge_process.poll() is not None  # a start-up failure, said above
+            ended = bridge_process.poll() is not None  # not stopped by us
             problem = stop_bridge_process(bridge_process)
-            if problem is not None and not ended:
+            if ended and bridge_came_up:
+                # nobody holds the port now: the servos keep their torque and last goal
+                what = problem or 'the bridge process ended'
+                print(f'[ERROR] {what} during the trial: torque off not confirmed (the '
+                      'servos hold their last goal; turn torque off by hand or power them '
+                      'down)', file=sys.stderr)
+                status = status or 1
+            elif problem is not None and not ended:  # a start-up failure is said above
                 print(f'[ERROR] {problem}', file=sys.stderr)
                 status = status or 1
         if recorder_process is not None:

@@ -235,6 +235,31 @@ def test_sigkill_of_bringup_mid_trial_leaves_every_servo_with_torque_off(tmp_pat
         bus.close()
 
 
+def test_a_bridge_process_that_dies_mid_trial_ends_the_trial_as_a_fault(tmp_path):
+    env = fresh_domain_env()
+    mark = env['PERIWAVE_TEST_MARK']
+    process = start_bringup(tmp_path, '--no-record', '--cycles', '5', env=env)
+    try:
+        lines = read_until(process, 'walking')
+        bridge = [pid for pid in marked_processes(mark)
+                  if bringup_module.BRIDGE_CHILD in describe([pid])[0]]
+        assert len(bridge) == 1, describe(marked_processes(mark))
+        os.kill(bridge[0], signal.SIGKILL)
+        rest, _ = process.communicate(timeout=60)
+        output = ''.join(lines) + rest
+        assert process.returncode == 1, output[-3000:]
+        assert ('fault during the trial: the dynamixel_bridge process ended (exit status -9)'
+                in output), output[-3000:]
+        assert 'torque off not confirmed' in output, output[-3000:]  # nobody holds the port
+        assert 'Traceback' not in output, output[-3000:]
+        left = wait_gone(mark, timeout=10.0)
+        assert left == [], f'left behind: {describe(left)}'
+    finally:
+        process.kill()
+        kill_marked(mark)
+        process.communicate(timeout=10)
+
+
 # -- SIGINT and SIGTERM end every node executable cleanly ---------------------------------------
 
 def test_signals_end_nodes_started_from_a_script_cleanly(tmp_path):

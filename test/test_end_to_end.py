@@ -61,6 +61,19 @@ def test_main_job_exits_zero_after_the_cycles(trial):
     assert 'torque off' in output
 
 
+def test_the_summary_gives_the_bridge_processes_own_cycle_figures(trial):
+    # the bridge runs in a process of its own: its figures come from its diagnostics, taken
+    # after the trial (a 1-cycle trial at 0.15 Hz runs ~11 s: over a thousand cycles at 100 Hz)
+    _, output, *_ = trial
+    match = re.search(r'^bridge cycles: (\d+), missed (\d+); cycle time median ([\d.]+) ms, '
+                      r'p99 ([\d.]+) ms, max ([\d.]+) ms$', output, re.MULTILINE)
+    assert match is not None, output[-3000:]
+    cycles, missed = int(match.group(1)), int(match.group(2))
+    median, p99, peak = (float(match.group(i)) for i in (3, 4, 5))
+    assert cycles > 1000 and missed < cycles, match.group(0)
+    assert 0.0 < median <= p99 <= peak, match.group(0)
+
+
 def test_joint_states_track_joint_targets_within_tolerance(trial):
     _, output, *_ = trial
     rows = ROW.findall(output)
