@@ -211,8 +211,13 @@ def run_layout(layout: str, seconds: float, domain_id: int, lead_s: float,
                            recorder=recorder, layout=layout)
         if recorder is not None:
             recorder.start_recording()
-        bringup.wait_for(lambda: monitor.bridge_state not in (None, 'starting'),
-                         bringup.BRIDGE_PROCESS_START_S, 'the bridge')
+
+        def bridge_up():
+            if bridge_process is not None and bridge_process.poll() is not None:
+                raise RuntimeError(f'the bridge process ended ({bridge_process.returncode})')
+            return monitor.bridge_state not in (None, 'starting')
+
+        bringup.wait_for(bridge_up, bringup.BRIDGE_PROCESS_START_S, 'the bridge')
         for srv, name, request in (
                 (Trigger, '/dynamixel_bridge/capture_calibration', Trigger.Request()),
                 (SetBool, '/dynamixel_bridge/enable_torque', SetBool.Request(data=True))):
