@@ -112,6 +112,19 @@ def wait_gone(mark, timeout):
     return marked_processes(mark)
 
 
+def assert_all_gone(mark, after, timeout=10.0):
+    """Assert that every process of ``mark`` ends within ``timeout`` (``after``: for the message)."""
+    left = wait_gone(mark, timeout)
+    assert left == [], f'left behind after {after}: {describe(left)}'
+
+
+def reap(process, mark):
+    """Kill ``process`` and every process of ``mark`` (first: one would hold the pipe open)."""
+    process.kill()
+    kill_marked(mark)
+    process.communicate(timeout=10)
+
+
 # -- bad options: one line naming the value and the bound, status 2, nothing started -----------
 
 @pytest.mark.parametrize('options, expected', [
@@ -195,12 +208,9 @@ def test_sigkill_of_bringup_takes_the_virtual_bus_and_the_bridge_with_it(tmp_pat
         assert any(bringup_module.BRIDGE_CHILD in row for row in children), children
         process.kill()
         process.wait(timeout=10)
-        left = wait_gone(mark, timeout=10.0)
-        assert left == [], f'orphaned after SIGKILL of bringup: {describe(left)}'
+        assert_all_gone(mark, 'SIGKILL of bringup')
     finally:
-        process.kill()
-        kill_marked(mark)  # first: an orphan would hold the output pipe open
-        process.communicate(timeout=10)
+        reap(process, mark)
 
 
 def test_sigkill_of_bringup_mid_trial_leaves_every_servo_with_torque_off(tmp_path):
@@ -226,12 +236,9 @@ def test_sigkill_of_bringup_mid_trial_leaves_every_servo_with_torque_off(tmp_pat
                 break
             time.sleep(0.05)
         assert torque == [0] * 8, f'torque after SIGKILL of bringup: {torque}'
-        left = wait_gone(mark, timeout=10.0)
-        assert left == [], f'orphaned after SIGKILL of bringup: {describe(left)}'
+        assert_all_gone(mark, 'SIGKILL of bringup')
     finally:
-        process.kill()
-        kill_marked(mark)
-        process.communicate(timeout=10)
+        reap(process, mark)
         bus.close()
 
 
@@ -252,12 +259,9 @@ def test_a_bridge_process_that_dies_mid_trial_ends_the_trial_as_a_fault(tmp_path
                 in output), output[-3000:]
         assert 'torque off not confirmed' in output, output[-3000:]  # nobody holds the port
         assert 'Traceback' not in output, output[-3000:]
-        left = wait_gone(mark, timeout=10.0)
-        assert left == [], f'left behind: {describe(left)}'
+        assert_all_gone(mark, 'the trial ended')
     finally:
-        process.kill()
-        kill_marked(mark)
-        process.communicate(timeout=10)
+        reap(process, mark)
 
 
 # -- SIGINT and SIGTERM end every node executable cleanly ---------------------------------------
