@@ -102,7 +102,7 @@ class DomainError(RuntimeError):
 
 
 class BridgeProcessEnded(RuntimeError):
-    """The bridge process ended before it came up; its own [FATAL] line above says why."""
+    """The bridge process ended before it came up (its log above says why, unless killed)."""
 
 
 MONITOR_SERVICES = (
@@ -238,11 +238,17 @@ class TrialMonitor(Node):
         self._processes.append((what, process))
 
     def _check_processes(self) -> None:
-        for what, process in list(self._processes):
+        ended = self.ended_process()
+        if ended is not None and ended not in self.faults:
+            self.faults.append(ended)
+
+    def ended_process(self) -> Optional[str]:
+        """Say which watched process has ended (None while all of them run)."""
+        for what, process in self._processes:
             status = process.poll()
             if status is not None:
-                self._processes.remove((what, process))
-                self.faults.append(f'the {what} process ended (exit status {status})')
+                return f'the {what} process ended (exit status {status})'
+        return None
 
     def _on_diagnostics(self, msg):
         for status in msg.status:
@@ -454,7 +460,8 @@ def wait_for(predicate, timeout, what, *, monitor: Optional['TrialMonitor'] = No
     """
     Poll ``predicate`` (the executor spins in its own thread) or raise TrialError.
 
-    With ``monitor``, another stack found in the domain meanwhile raises DomainError; with
+    With ``monitor``, another stack found in the domain meanwhile raises DomainError, and a
+    process of the stack that ended (:meth:`TrialMonitor.watch_process`) TrialError; with
     ``quiet``, a timeout just returns.
     """
     deadline = time.monotonic() + timeout
@@ -462,6 +469,9 @@ def wait_for(predicate, timeout, what, *, monitor: Optional['TrialMonitor'] = No
         check_stop()
         if monitor is not None and monitor.conflict is not None:
             raise DomainError(monitor.conflict)
+        ended = None if monitor is None else monitor.ended_process()
+        if ended is not None:
+            raise TrialError(ended)
         if time.monotonic() > deadline:
             if quiet:
                 return
@@ -559,8 +569,8 @@ def spin_stack(spinners: Spinners, *, gait: Node, kinematics: Node, bridge: Node
     writes the goals ~2.5 ms after their stamp instead of 0-10 ms). Measured on this loaded
     2-core machine (benchmarks/bench_latency.py, load 5-8) they were worse than 'single':
     the threads share one GIL, the bridge's cycle grows from ~5.5 to ~8 ms and goals queue
-    behind it. Hence 'single' stays the default; the others are there to measure on a
-    quieter machine, or once the bridge's cycle leaves the GIL. 'bridge_process': the bridge
+    behind it. Hence 'single' was the default of the three; the others are there to measure
+    on a quieter machine. 'bridge_process' (the default now, measured best): the bridge
     is not in this process (:func:`start_bridge_process`), its control thread shares a GIL
     with none of these; gait and kinematics spin on a thread of their own (an EventsExecutor
     when ``spinners`` has them: :class:`Spinners`).
@@ -593,12 +603,14 @@ def start_bridge_process(port: str, baud: int, calibration_file: Optional[str],
     session, as the virtual bus: a terminal's Ctrl-C reaches bringup alone, which turns torque
     off through the bridge's service and then stops it (:func:`stop_bridge_process`); it also
     ends when bringup dies (SIGTERM from the kernel, SIGKILL of bringup included), and its own
-    exit path turns torque off then. ``child``: the command before the ROS arguments (a
+    exit path turns torque off then (Linux's PR_SET_PDEATHSIG: the kernel sends SIGTERM; the
+    bridge has no poll of its parent). ``child``: the command before the ROS arguments (a
     benchmark's instrumented bridge); by default this module's ``--bridge-child``.
     """
     ros_args = list(ros_args or [])
     extra = ros_args[ros_args.index('--ros-args'):] if '--ros-args' in ros_args else []
-    params = ['--ros-args', '-p', f'port:={port}', '-p', f'baud_rate:={int(baud)}']
+    params = ['--ros-args', '-p', f'port:={port}', '-p', f'baud_rate:={int(baud)}',
+              '-p', 'autostart:=true']  # it must come up: bringup waits for it
     if calibration_file is not None:
         params += ['-p', f'calibration_file:={calibration_file}']
     if child is None:
@@ -612,8 +624,9 @@ def stop_bridge_process(process: subprocess.Popen,
     """
     Stop the bridge process (SIGTERM: its exit path turns torque off); None if it ended well.
 
-    Otherwise the problem, for the caller to print: a non-zero exit status, or a process that
-    had to be killed after ``timeout_s`` (its torque off then is not confirmed).
+    Otherwise the problem, for the caller to print: a non-zero exit status (the bridge exits 1
+    when its exit path could not confirm torque off on every servo), or a process that had to
+    be killed after ``timeout_s``.
     """
     if process.poll() is None:
         process.terminate()
@@ -622,9 +635,11 @@ def stop_bridge_process(process: subprocess.Popen,
     except subprocess.TimeoutExpired:
         process.kill()
         process.wait()
-        return f'the bridge process did not stop within {timeout_s:g} s and was killed'
+        return (f'the bridge process did not stop within {timeout_s:g} s and was killed: '
+                'torque off not confirmed')
     if status != 0:
-        return f'the bridge process ended with exit status {status}'
+        return (f'the bridge process ended with exit status {status}: torque off on its exit '
+                'not confirmed (its log above says why)')
     return None
 
 
@@ -750,15 +765,16 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
             print(f'recording to {bag_path}')
             wait_recorded(monitor)
 
-        def bridge_up() -> bool:
+        try:
+            wait_for(lambda: monitor.bridge_state not in (None, 'starting'),
+                     10 if bridge_process is None else BRIDGE_PROCESS_START_S,
+                     'the bridge to come up', monitor=monitor)
+        except TrialError:
             if bridge_process is not None and bridge_process.poll() is not None:
                 raise BridgeProcessEnded(
                     f'the bridge process ended with exit status {bridge_process.returncode} '
-                    'before it came up: nothing was moved')
-            return monitor.bridge_state is not None and monitor.bridge_state != 'starting'
-
-        wait_for(bridge_up, 10 if bridge_process is None else BRIDGE_PROCESS_START_S,
-                 'the bridge to come up', monitor=monitor)
+                    'before it came up: torque was never on') from None
+            raise
         bridge_came_up = True
         if bus is not None:
             # the virtual robot powers up at its reference pose, wherever its encoders are:
@@ -789,31 +805,32 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
                                               trial_runner.session_options(args), stop=stop)
             confirmed, torque_text = torque_off(monitor)
             print(f'torque off: {torque_text}')
-            return status if confirmed or status else 1
-        monitor.tracking = TrackingStats()  # the trial's error starts with the wave
-        reply = monitor.call(Trigger, '/gait_generator/start', Trigger.Request())
-        if not reply.success:
-            raise TrialError(f'gait start refused: {reply.message}')
-        trial_s = args.cycles / args.frequency + 2 * args.ramp_time
-        print(f'walking {args.cycles} cycles at {args.frequency:g} Hz '
-              f'(A_vert {args.a_vert_deg:g} deg, phi {args.phi:.4g} rad, '
-              f'delta_l {args.delta_l:g} m): about {trial_s:.0f} s')
-        timeout = args.timeout if args.timeout is not None else trial_s + 30.0
-        wait_for(lambda: monitor.gait_state == 'finished' or monitor.faults, timeout,
-                 'the gait to finish')
-        if monitor.faults:
-            monitor.call(Trigger, '/gait_generator/stop', Trigger.Request())
-            raise TrialError('fault during the trial: ' + '; '.join(monitor.faults))
-        wait_for(lambda: False, 0.3, '', quiet=True)  # the last samples, at the neutral pose
-        confirmed, torque_text = torque_off(monitor)
-        print(f'torque off: {torque_text}')
-        if recorder_process is not None:
-            bag_path = recorder_call(monitor, 'stop')
-        status = 0 if confirmed else 1
-        print_summary(monitor, bridge, bag_path, args)
-        if monitor.cycles < args.cycles:
-            print(f'only {monitor.cycles} of {args.cycles} cycles ran', file=sys.stderr)
-            status = 1
+            status = status if confirmed or status else 1
+        else:
+            monitor.tracking = TrackingStats()  # the trial's error starts with the wave
+            reply = monitor.call(Trigger, '/gait_generator/start', Trigger.Request())
+            if not reply.success:
+                raise TrialError(f'gait start refused: {reply.message}')
+            trial_s = args.cycles / args.frequency + 2 * args.ramp_time
+            print(f'walking {args.cycles} cycles at {args.frequency:g} Hz '
+                  f'(A_vert {args.a_vert_deg:g} deg, phi {args.phi:.4g} rad, '
+                  f'delta_l {args.delta_l:g} m): about {trial_s:.0f} s')
+            timeout = args.timeout if args.timeout is not None else trial_s + 30.0
+            wait_for(lambda: monitor.gait_state == 'finished' or monitor.faults, timeout,
+                     'the gait to finish')
+            if monitor.faults:
+                monitor.call(Trigger, '/gait_generator/stop', Trigger.Request())
+                raise TrialError('fault during the trial: ' + '; '.join(monitor.faults))
+            wait_for(lambda: False, 0.3, '', quiet=True)  # the last samples, at the neutral pose
+            confirmed, torque_text = torque_off(monitor)
+            print(f'torque off: {torque_text}')
+            if recorder_process is not None:
+                bag_path = recorder_call(monitor, 'stop')
+            status = 0 if confirmed else 1
+            print_summary(monitor, bridge, bag_path, args)
+            if monitor.cycles < args.cycles:
+                print(f'only {monitor.cycles} of {args.cycles} cycles ran', file=sys.stderr)
+                status = 1
     except TrialError as error:
         print(f'[ERROR] {error}', file=sys.stderr)
     except DomainError as error:
@@ -836,7 +853,7 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
         interrupted = str(error) or 'Ctrl-C'
         status = 130
         if spinners.alive() and (bridge is not None or (
-                bridge_process is not None and bridge_process.poll() is None)):
+                bridge_came_up and bridge_process.poll() is None)):
             # through the bridge's service, so the line printed below says what it confirmed
             _, torque_text = torque_off(monitor)
     finally:
@@ -856,7 +873,7 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
                       'servos hold their last goal; turn torque off by hand or power them '
                       'down)', file=sys.stderr)
                 status = status or 1
-            elif problem is not None and not ended:  # a start-up failure is said above
+            elif problem is not None and bridge_came_up:  # a start-up failure is said above
                 print(f'[ERROR] {problem}', file=sys.stderr)
                 status = status or 1
         if recorder_process is not None:

@@ -137,6 +137,7 @@ class DynamixelBridgeNode(LifecycleNode):
         self._next_graph_check = 0.0
         self._estop_pending = False  # ~/emergency_stop while the port was lost
         self._closed = False
+        self._closed_cleanly = True  # close() confirmed torque off on every servo (or no port)
         self._publish_state()
 
     # -- the lifecycle ----------------------------------------------------------------------
@@ -1017,22 +1018,29 @@ class DynamixelBridgeNode(LifecycleNode):
             f'{name}={new[name]!r}' for name in sorted(changed)))
 
     # -- shutdown ---------------------------------------------------------------------------
-    def close(self) -> None:
-        """Stop the timers, turn torque off on every servo and close the port (idempotent)."""
+    def close(self) -> bool:
+        """
+        Stop the timers, turn torque off on every servo and close the port (idempotent).
+
+        Return False if the port was open and torque off was not confirmed by every servo
+        (``run_node`` then exits with status 1: a parent, such as bringup, learns it).
+        """
         if self._closed:
-            return
+            return self._closed_cleanly
         self._closed = True
         self._stop_timers()
         was_open = self._bus.is_open
         with self._bus.patient(PATIENT_MARGIN_S):  # the broadcast went first: now confirm
             errors = self._bus.close(torque_off=True)
         self._core.torque_on = False
+        self._closed_cleanly = not (was_open and errors)
         if was_open:
             if errors:
                 self.get_logger().error('closing: torque off not confirmed: '
                                         + '; '.join(str(e) for e in errors))
             else:
                 self.get_logger().info('closed: torque off on every servo, port released')
+        return self._closed_cleanly
 
     def destroy_node(self):
         """Turn torque off (if not done yet), then destroy the node."""

@@ -235,7 +235,9 @@ def run_node(node_factory, args=None, *, name: str = 'periwave_ros',
     ``(exception types, exit status, message)`` rules tried in order before the default
     rule (start-up parameter errors: status 2, the error's own text). ``startup_errors`` are
     further types that mean "cannot start as configured" (a missing servo, a busy port):
-    status 2 as well. ``name`` names the logger used before the node exists.
+    status 2 as well. ``name`` names the logger used before the node exists. On the way out
+    the node's ``close()`` runs (if it has one); one that returns False (the bridge: torque
+    off not confirmed by every servo) makes a status 0 into 1.
     """
     rules = list(errors) + [(STARTUP_ERRORS + tuple(startup_errors), 2, str)]
     handled = tuple(t for types, _, _ in rules for t in types)
@@ -268,8 +270,9 @@ def run_node(node_factory, args=None, *, name: str = 'periwave_ros',
             stop.hold()
             if node is not None:
                 close = getattr(node, 'close', None)
-                if close is not None:
-                    close()
+                # a close() that says False (the bridge: torque off not confirmed) fails the exit
+                if close is not None and close() is False and status == 0:
+                    status = 1
                 node.destroy_node()
             rclpy.try_shutdown()
     return status

@@ -113,7 +113,7 @@ def wait_gone(mark, timeout):
 
 
 def assert_all_gone(mark, after, timeout=10.0):
-    """Assert that every process of ``mark`` ends within ``timeout`` (``after``: for the message)."""
+    """Assert that every process of ``mark`` ends within ``timeout`` (``after``: what ended)."""
     left = wait_gone(mark, timeout)
     assert left == [], f'left behind after {after}: {describe(left)}'
 
@@ -262,6 +262,31 @@ def test_a_bridge_process_that_dies_mid_trial_ends_the_trial_as_a_fault(tmp_path
         assert_all_gone(mark, 'the trial ended')
     finally:
         reap(process, mark)
+
+
+@pytest.mark.parametrize('silent, status', [((), 0), ((3,), 1)])
+def test_the_bridges_exit_status_says_whether_torque_off_was_confirmed(tmp_path, silent,
+                                                                       status):
+    # bringup learns from this status what the bridge process's exit path confirmed
+    bus = VirtualBus(list(range(1, 9))).start()
+    env = fresh_domain_env(HOME=str(tmp_path))
+    process = subprocess.Popen(
+        [sys.executable, '-m', 'periwave_ros.dynamixel_bridge', '--ros-args', '-p',
+         f'port:={bus.device_path}', '-p', f'calibration_file:={tmp_path / "cal.yaml"}'],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        lines = read_until(process, 'dynamixel_bridge up on')
+        for dxl_id in silent:
+            bus.set_silent(dxl_id)  # a servo that no longer answers: its torque off unconfirmed
+        process.send_signal(signal.SIGTERM)
+        rest, _ = process.communicate(timeout=30)
+        output = ''.join(lines) + rest
+        assert process.returncode == status, output[-3000:]
+        expected = 'torque off not confirmed' if silent else 'torque off on every servo'
+        assert expected in output, output[-3000:]
+    finally:
+        reap(process, env['PERIWAVE_TEST_MARK'])
+        bus.close()
 
 
 # -- SIGINT and SIGTERM end every node executable cleanly ---------------------------------------
