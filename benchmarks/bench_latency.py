@@ -34,6 +34,7 @@ import tempfile
 import time
 from types import SimpleNamespace
 
+from bench_recorder import cpu_seconds  # a process's CPU time from /proc
 from dynamixel_sdk import PortHandler
 from periwave_ros import bringup, trial_runner
 from periwave_ros.bag_recorder import BagRecorder
@@ -147,13 +148,6 @@ def bridge_child(argv) -> int:
                        'cycles': cycles}, handle)
 
 
-def process_cpu_s(pid: int) -> float:
-    """CPU time [s] a process has used (user + system), from /proc."""
-    with open(f'/proc/{pid}/stat') as handle:
-        fields = handle.read().rsplit(')', 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
-
-
 def percentile(ordered, fraction):
     return ordered[min(len(ordered) - 1, int(fraction * len(ordered)))]
 
@@ -235,13 +229,13 @@ def run_layout(layout: str, seconds: float, domain_id: int, lead_s: float,
         if bridge is not None:
             bridge.stats = type(bridge.stats)(window=100000)  # the walking gait's cycles only
         pids = [os.getpid()] + ([bridge_process.pid] if bridge_process is not None else [])
-        cpu_before = [process_cpu_s(pid) for pid in pids]
+        cpu_before = [cpu_seconds(pid) for pid in pids]
         window = (time.time(), None)
         PROBE.recording = True
         time.sleep(seconds)
         PROBE.recording = False
         window = (window[0], time.time())
-        cpu = [(process_cpu_s(pid) - before) / seconds for pid, before in zip(pids, cpu_before)]
+        cpu = [(cpu_seconds(pid) - before) / seconds for pid, before in zip(pids, cpu_before)]
         load_after = os.getloadavg()
         if bridge is not None:
             cycles = bridge.stats

@@ -45,6 +45,7 @@ from periwave_ros.cable_kinematics import CableKinematicsNode
 from periwave_ros.core import config
 from periwave_ros.core import control_table as ct
 from periwave_ros.core.bag import BagError
+from periwave_ros.core.bridge_diagnostics import BUS_STATUS_NAME
 from periwave_ros.core.bridge_logic import BRIDGE_TABLE
 from periwave_ros.core.params import check_value, ParamError
 from periwave_ros.core.recording import DEFAULT_MOCAP_TOPIC
@@ -53,7 +54,7 @@ from periwave_ros.dynamixel_bridge import BridgeStartupError, DynamixelBridgeNod
 from periwave_ros.gait_generator import DuplicateNodeError, GaitGeneratorNode
 from periwave_ros.qos import LATCHED
 from periwave_ros.ros_graph import unrecorded
-from periwave_ros.ros_main import ServiceCalls, STARTUP_ERRORS, StopSignals
+from periwave_ros.ros_main import ros_arguments, ServiceCalls, STARTUP_ERRORS, StopSignals
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import Executor, SingleThreadedExecutor
@@ -252,7 +253,7 @@ class TrialMonitor(Node):
 
     def _on_diagnostics(self, msg):
         for status in msg.status:
-            if status.name == BRIDGE_DIAGNOSTICS:
+            if status.name == BUS_STATUS_NAME:
                 self.bridge_figures = {value.key: value.value for value in status.values}
                 self.bridge_figures_at = time.monotonic()
             if status.level >= DiagnosticStatus.ERROR:
@@ -483,7 +484,6 @@ LAYOUTS = ('single', 'bridge_alone', 'motor_path', 'bridge_process')
 BRIDGE_CHILD = '--bridge-child'  # python -m periwave_ros.bringup --bridge-child PID --ros-args ..
 BRIDGE_PROCESS_START_S = 30.0  # imports, DDS and the bridge's start-up (ping, profiles), loaded
 BRIDGE_PROCESS_STOP_S = 10.0  # its exit path: torque off confirmed by every servo, port closed
-BRIDGE_DIAGNOSTICS = 'dynamixel_bridge: bus'  # the status with its cycle figures
 # the gait ticks this long before the bridge's control cycle: time for the targets to pass the
 # kinematics and reach the bridge (about 1 ms here), so the cycle writes goals stamped
 # GAIT_LEAD_S before, not up to a period before
@@ -607,15 +607,13 @@ def start_bridge_process(port: str, baud: int, calibration_file: Optional[str],
     bridge has no poll of its parent). ``child``: the command before the ROS arguments (a
     benchmark's instrumented bridge); by default this module's ``--bridge-child``.
     """
-    ros_args = list(ros_args or [])
-    extra = ros_args[ros_args.index('--ros-args'):] if '--ros-args' in ros_args else []
     params = ['--ros-args', '-p', f'port:={port}', '-p', f'baud_rate:={int(baud)}',
               '-p', 'autostart:=true']  # it must come up: bringup waits for it
     if calibration_file is not None:
         params += ['-p', f'calibration_file:={calibration_file}']
     if child is None:
         child = [sys.executable, '-m', 'periwave_ros.bringup', BRIDGE_CHILD, str(os.getpid())]
-    command = list(child) + extra + params
+    command = list(child) + ros_arguments(ros_args) + params
     return subprocess.Popen(command, start_new_session=True)
 
 
@@ -868,12 +866,10 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
             problem = stop_bridge_process(bridge_process)
             if ended and bridge_came_up:
                 # nobody holds the port now: the servos keep their torque and last goal
-                what = problem or 'the bridge process ended'
-                print(f'[ERROR] {what} during the trial: torque off not confirmed (the '
-                      'servos hold their last goal; turn torque off by hand or power them '
-                      'down)', file=sys.stderr)
-                status = status or 1
-            elif problem is not None and bridge_came_up:  # a start-up failure is said above
+                problem = (f'{problem or "the bridge process ended"} during the trial: torque '
+                           'off not confirmed (the servos hold their last goal; turn torque '
+                           'off by hand or power them down)')
+            if problem is not None and bridge_came_up:  # a start-up failure is said above
                 print(f'[ERROR] {problem}', file=sys.stderr)
                 status = status or 1
         if recorder_process is not None:
@@ -984,12 +980,16 @@ def print_summary(monitor: TrialMonitor, bridge: Optional[DynamixelBridgeNode], 
     for name, unit, rms, peak, count in monitor.tracking.rows():
         print(f'  {name:<16} {rms:>7.3f} {unit:<3} {peak:>7.3f} {unit:<3} {count}')
     if bridge is not None:
-        stats = bridge.stats
-        print(f'bridge cycles: {stats.cycles}, missed {stats.missed}; cycle time median '
-              f'{stats.median * 1e3:.2f} ms, p99 {stats.percentile(0.99) * 1e3:.2f} ms, '
-              f'max {stats.maximum * 1e3:.2f} ms')
+        figures, age = bridge.stats.summary(), ''
     else:
-        print(bridge_process_figures(monitor))
+        figures, age = bridge_process_figures(monitor)
+    if figures is None:
+        print('bridge cycles: unknown (no diagnostics from the bridge process)')
+    else:
+        print(f'bridge cycles: {figures["cycles"]}, missed {figures["missed_cycles"]}; cycle '
+              f'time median {float(figures["cycle_median_ms"]):.2f} ms, p99 '
+              f'{float(figures["cycle_p99_ms"]):.2f} ms, max '
+              f'{float(figures["cycle_max_ms"]):.2f} ms{age}')
     print('faults: ' + ('; '.join(monitor.faults) if monitor.faults else 'none'))
     if len(monitor.poses) > 1 and monitor.cycles:
         dx = monitor.poses[-1][0] - monitor.poses[0][0]
@@ -1000,25 +1000,29 @@ def print_summary(monitor: TrialMonitor, bridge: Optional[DynamixelBridgeNode], 
         print(f'bag: {bag_path}  (bag_tool info {bag_path})')
 
 
-def bridge_process_figures(monitor: TrialMonitor, fresh_s: float = 2.5) -> str:
-    """
-    Return the summary line of a bridge in its own process, from its next diagnostics.
+# CycleStats.summary() key -> the bridge's diagnostics key of the same figure
+_SUMMARY_KEYS = {'cycles': 'cycles', 'missed_cycles': 'missed_cycles',
+                 'cycle_median_ms': 'cycle_time_median_ms', 'cycle_p99_ms': 'cycle_time_p99_ms',
+                 'cycle_max_ms': 'cycle_time_max_ms'}
 
-    Waits up to ``fresh_s`` for diagnostics newer than the call (the bridge publishes them at
-    1-2 Hz), so the figures cover the trial to its end; else says how old the last ones are.
+
+def bridge_process_figures(monitor: TrialMonitor,
+                           fresh_s: float = 2.5) -> Tuple[Optional[Dict[str, str]], str]:
+    """
+    Return a bridge process's cycle figures (CycleStats.summary()'s keys) and their age text.
+
+    From its next diagnostics: waits up to ``fresh_s`` for some newer than the call (the
+    bridge publishes them at 1-2 Hz), so the figures cover the trial to its end; else the
+    text says how old the last ones are. (None, '') if none came, or some figure is missing.
     """
     asked = time.monotonic()
     wait_for(lambda: (monitor.bridge_figures_at or 0.0) > asked, fresh_s, '', quiet=True)
-    figures = monitor.bridge_figures
-    if not figures:
-        return 'bridge cycles: unknown (no diagnostics from the bridge process)'
+    values = monitor.bridge_figures
+    if not all(key in values for key in _SUMMARY_KEYS.values()):
+        return None, ''
     age = '' if monitor.bridge_figures_at > asked else (
         f' (its diagnostics of {time.monotonic() - monitor.bridge_figures_at:.1f} s ago)')
-    return (f'bridge cycles: {figures.get("cycles", "?")}, missed '
-            f'{figures.get("missed_cycles", "?")}; cycle time median '
-            f'{float(figures.get("cycle_time_median_ms", "nan")):.2f} ms, p99 '
-            f'{float(figures.get("cycle_time_p99_ms", "nan")):.2f} ms, max '
-            f'{float(figures.get("cycle_time_max_ms", "nan")):.2f} ms{age}')
+    return {ours: values[theirs] for ours, theirs in _SUMMARY_KEYS.items()}, age
 
 
 def main(argv=None) -> int:

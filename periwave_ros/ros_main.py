@@ -224,6 +224,12 @@ class ServiceCalls:
         return answered.result()
 
 
+def ros_arguments(argv: Optional[Sequence[str]]) -> List[str]:
+    """Return ``argv`` from its first ``--ros-args`` on, for a child process (empty if none)."""
+    argv = list(argv or [])
+    return argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
+
+
 def run_node(node_factory, args=None, *, name: str = 'periwave_ros',
              run: Optional[Callable[[object], Optional[int]]] = None,
              errors: Sequence[ErrorRule] = (),

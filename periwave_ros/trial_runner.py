@@ -34,7 +34,7 @@ from periwave_ros.core import protocol as proto
 from periwave_ros.core.bag import BagError, open_bag, TRIAL_METADATA_NAME
 from periwave_ros.qos import LATCHED
 from periwave_ros.ros_graph import unrecorded
-from periwave_ros.ros_main import ServiceCalls, StopSignals
+from periwave_ros.ros_main import ros_arguments, ServiceCalls, StopSignals
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.srv import GetParameters, SetParameters, SetParametersAtomically
 import rclpy
@@ -660,9 +660,7 @@ def start_recorder_process(bag_dir: str, ros_args: Optional[List[str]] = None):
     with its parent (SIGTERM, as virtual_servos does) and in a session of its own, so a
     terminal's Ctrl-C reaches only the parent, which closes the trial first.
     """
-    ros_args = list(ros_args or [])
-    extra = ros_args[ros_args.index('--ros-args'):] if '--ros-args' in ros_args else []
-    extra = extra or ['--ros-args']
+    extra = ros_arguments(ros_args) or ['--ros-args']
     command = [sys.executable, '-m', 'periwave_ros.trial_runner', RECORDER_CHILD,
                str(os.getpid())] + extra + ['-p', 'autostart:=false',
                                             '-p', f'output_dir:={Path(bag_dir).resolve()}']

@@ -71,6 +71,9 @@ def motor_diagnostic(motor_status: MotorStatus) -> DiagnosticContent:
                              f'dynamixel:{motor.dxl_id}', values)
 
 
+BUS_STATUS_NAME = 'dynamixel_bridge: bus'  # the status of the bridge as a whole
+
+
 def bridge_diagnostic(core: BridgeCore, stats: CycleStats, *, port: str, baud: int,
                       control_rate: float, wire_time_s: float) -> DiagnosticContent:
     """Return the diagnostic status of the bridge as a whole."""
@@ -107,4 +110,4 @@ def bridge_diagnostic(core: BridgeCore, stats: CycleStats, *, port: str, baud: i
         message += f' (goal jump, catching up: {", ".join(core.catching_up)})'
     if many_missed:
         message += f' ({stats.missed} of {stats.cycles} cycles late)'
-    return DiagnosticContent(level, 'dynamixel_bridge: bus', message, port, values)
+    return DiagnosticContent(level, BUS_STATUS_NAME, message, port, values)
