@@ -160,10 +160,12 @@ def start_recorder_process(bags: str, domain_id: int):
 
 
 def run_layout(layout: str, seconds: float, domain_id: int, lead_s: float,
-               recorder_in: str = 'process', control_rate: float = 100.0) -> dict:
+               recorder_in: str = 'process', control_rate: float = 100.0,
+               priority: int = 0, bus_priority: int = 0) -> dict:
     """Run the stack with one layout; return the latency figures [ms]."""
     PROBE.__init__()
-    args = SimpleNamespace(baud=1_000_000, return_delay_us=0.0, no_pace=False, world=None)
+    args = SimpleNamespace(baud=1_000_000, return_delay_us=0.0, no_pace=False, world=None,
+                           virtual_bus_priority=bus_priority)
     bus, port = bringup.start_virtual_servos(args)
     context = Context()
     rclpy.init(context=context, domain_id=domain_id)
@@ -185,11 +187,13 @@ def run_layout(layout: str, seconds: float, domain_id: int, lead_s: float,
         if in_process:
             bridge = DynamixelBridgeNode(context=context, parameter_overrides=[
                 Parameter('port', value=port), Parameter('control_rate', value=control_rate),
-                Parameter('calibration_file', value=calibration)])
+                Parameter('calibration_file', value=calibration),
+                Parameter('control_thread_priority', value=priority)])
         else:
             bridge_process = bringup.start_bridge_process(
                 port, args.baud, calibration,
-                ['--ros-args', '-p', f'control_rate:={float(control_rate)!r}'],
+                ['--ros-args', '-p', f'control_rate:={float(control_rate)!r}',
+                 '-p', f'control_thread_priority:={priority}'],
                 child=[sys.executable, os.path.abspath(__file__), BRIDGE_CHILD, child_out,
                        str(os.getpid())])
         bags = os.path.join(scratch, 'bags')
@@ -292,9 +296,10 @@ def summarize(layout, lead, load_before, load_after, bridge_text) -> dict:
             'bridge': bridge_text}
 
 
-def print_result(result: dict) -> None:
+def print_result(result: dict, priority: int = 0) -> None:
     lead = result['lead']
     print(f'\n== layout {result["layout"]}'
+          + (f', control_thread_priority {priority} (SCHED_FIFO)' if priority else '')
           + (f' (gait leads the bridge cycle by {lead * 1e3:.2f} ms)' if lead else ''))
     print(f'load average before {result["load"][0][0]:.2f}, after {result["load"][1][0]:.2f} '
           f'(1 min); {result["samples"]} goals; {result["bridge"]}')
@@ -324,6 +329,13 @@ def main(argv=None) -> int:
                         "bringup's; 0: not aligned)")
     parser.add_argument('--control-rate', type=float, default=100.0,
                         help="the bridge's control_rate [Hz] (the gait stays at 100 Hz)")
+    parser.add_argument('--priorities', type=int, nargs='+', default=[0], metavar='N',
+                        help="the bridge's control_thread_priority (0: normal scheduling; "
+                        '1-99: SCHED_FIFO); each layout runs once per value, in turn')
+    parser.add_argument('--bus-priority', type=int, default=0, metavar='N',
+                        help='the virtual bus under SCHED_FIFO at N (1-99), as servos with '
+                        'processors of their own (0: normal scheduling, it competes for the '
+                        'CPUs with the stack)')
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == [BRIDGE_CHILD]:
         return bridge_child(argv[1:])
@@ -332,10 +344,14 @@ def main(argv=None) -> int:
     instrument()
     print(f'bench_latency: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} '
           f'(1 min) at the start; gait 100 Hz, bridge {args.control_rate:g} Hz, paced '
-          '1 Mbit/s virtual bus')
+          '1 Mbit/s virtual bus'
+          + (f' under SCHED_FIFO {args.bus_priority}' if args.bus_priority else ''))
     for layout in args.layouts:
-        print_result(run_layout(layout, args.seconds, args.domain_id, args.lead_ms * 1e-3,
-                                args.recorder, args.control_rate))
+        for priority in args.priorities:
+            result = run_layout(layout, args.seconds, args.domain_id, args.lead_ms * 1e-3,
+                                args.recorder, args.control_rate, priority,
+                                args.bus_priority)
+            print_result(result, priority)
     return 0
 
 

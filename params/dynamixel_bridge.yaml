@@ -22,3 +22,4 @@ dynamixel_bridge:
     packet_timeout_margin: 0.004  # [s] [0.0005, 0.5] read-only
     servo_lost_timeout: 0.3  # [s] [0.01, 10]
     diagnostics_period: 1.0  # [s] [0.1, 60] read-only
+    control_thread_priority: 0  # [0, 99]

@@ -44,6 +44,7 @@ from periwave_ros import trial_runner
 from periwave_ros.cable_kinematics import CableKinematicsNode
 from periwave_ros.core import config
 from periwave_ros.core import control_table as ct
+from periwave_ros.core import realtime
 from periwave_ros.core.bag import BagError
 from periwave_ros.core.bridge_diagnostics import BUS_STATUS_NAME
 from periwave_ros.core.bridge_logic import BRIDGE_TABLE
@@ -291,6 +292,11 @@ def parse_args(argv):
                         'set 0, as the bridge advises)')
     parser.add_argument('--no-pace', action='store_true',
                         help='virtual bus: do not pace bytes at the baud rate')
+    parser.add_argument('--virtual-bus-priority', type=int, default=0, metavar='N',
+                        help='virtual bus: serve under SCHED_FIFO at priority N (1-99), as real '
+                        'servos answer whatever this machine runs; pair it with a lower '
+                        '-p dynamixel_bridge:control_thread_priority:=M (default 0: normal '
+                        'scheduling)')
     parser.add_argument('--bag-dir', default='bags',
                         help='record the trial into a new bag under this directory')
     parser.add_argument('--no-record', action='store_true', help='do not record a bag')
@@ -365,6 +371,13 @@ def check_args(args) -> None:
         if not low <= args.return_delay_us <= high:  # also refuses nan
             raise ArgError(f'--return-delay-us = {args.return_delay_us!r}: must be within '
                            f'[{low:g}, {high:g}] us (RETURN_DELAY_TIME, 2 us steps)')
+    if args.virtual_bus_priority:
+        if args.port is not None or args.world:
+            raise ArgError(f'--virtual-bus-priority = {args.virtual_bus_priority}: only for the '
+                           'bare virtual bus (not with --port or --world)')
+        if not 0 <= args.virtual_bus_priority <= realtime.MAX_PRIORITY:
+            raise ArgError(f'--virtual-bus-priority = {args.virtual_bus_priority}: must be '
+                           f'within [0, {realtime.MAX_PRIORITY}]')
     for option, value in (('--homing-timeout', args.homing_timeout),
                           ('--timeout', args.timeout)):
         if value is not None and not 0.0 < value < math.inf:
@@ -942,6 +955,7 @@ def start_virtual_servos(args) -> Tuple[subprocess.Popen, str]:
     command = [sys.executable, '-m', module, '--ids', '1-8',
                '--baud', str(args.baud), '--return-delay-us', str(args.return_delay_us),
                '--parent-pid', str(os.getpid())] + ([] if args.no_pace else ['--pace']) + (
+        ['--priority', str(args.virtual_bus_priority)] if args.virtual_bus_priority else []) + (
         ['--ros-args', '-p', f'world:={args.world}'] if args.world else [])
     process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True,
                                start_new_session=True)

@@ -31,6 +31,7 @@ from typing import Dict, List, Optional
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from periwave_ros.core import bridge_logic as bl
 from periwave_ros.core import control_table as ct
+from periwave_ros.core import realtime
 from periwave_ros.core.dxl_bus import DxlBus, DxlError, ftdi_latency_ms, sync_cycle_wire_time
 from periwave_ros.qos import LATCHED
 from periwave_ros.ros_main import run_node
@@ -126,6 +127,8 @@ class DynamixelBridgeNode(LifecycleNode):
         self._next_log: Dict[str, float] = {}
         self.control_thread_cpu_s = 0.0  # CPU time the control cycles took (benchmarks)
         self._states_msg = JointState(name=[m.name for m in self._motors])
+        self._scheduling = realtime.Scheduling('no control thread yet')
+        self._priority_pending = True  # the control thread applies control_thread_priority
         self._slow_timer = None
         self._watchdog_armed = False
         self._profile_pending = True
@@ -270,6 +273,7 @@ class DynamixelBridgeNode(LifecycleNode):
         self._cycle_stop = threading.Event()
         self._early_goals = None
         self._phase = bl.GoalPhase()
+        self._priority_pending = True  # a new thread has the executor's scheduling
         sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
         self._cycle_thread = threading.Thread(target=self._control_loop, name='dxl_control',
                                               daemon=True)
@@ -318,7 +322,10 @@ class DynamixelBridgeNode(LifecycleNode):
         deadline = time.monotonic()
         busy = 0.0
         cpu_base, cpu_start = self.control_thread_cpu_s, time.thread_time()
+        started_with = realtime.thread_scheduling()
         while not stop.is_set():
+            if self._priority_pending:
+                self._apply_priority(started_with)
             period = self._period
             deadline += period
             try:
@@ -341,6 +348,19 @@ class DynamixelBridgeNode(LifecycleNode):
             except Exception as error:  # noqa: B902 (handed to the executor, not swallowed)
                 self._hand_over(error)
                 return
+
+    def _apply_priority(self, started_with) -> None:
+        """Give the control thread (the caller) the scheduling control_thread_priority asks."""
+        self._priority_pending = False
+        priority = self._params.values.control_thread_priority
+        scheduling = realtime.apply_thread_priority(priority, started_with)
+        self._scheduling = scheduling
+        if scheduling.problem:
+            self.get_logger().warning(
+                f'control_thread_priority {priority}: {scheduling.problem}; the control thread '
+                f'runs under {scheduling.text}')
+        else:
+            self.get_logger().info(f'control thread: {scheduling.text}')
 
     def _wait_for_deadline(self, deadline: float) -> float:
         """
@@ -775,7 +795,8 @@ class DynamixelBridgeNode(LifecycleNode):
         contents = [bl.bridge_diagnostic(self._core, self.stats, port=p.port,
                                          baud=p.baud_rate if in_use is None else in_use,
                                          control_rate=p.control_rate,
-                                         wire_time_s=self._wire_time)]
+                                         wire_time_s=self._wire_time,
+                                         scheduling=self._scheduling)]
         contents += [bl.motor_diagnostic(s) for s in self._core.status.values()]
         for content in contents:
             array.status.append(DiagnosticStatus(
@@ -1009,6 +1030,8 @@ class DynamixelBridgeNode(LifecycleNode):
             self._profile_pending = True
         if 'bus_watchdog' in changed:
             self._watchdog_armed = False
+        if 'control_thread_priority' in changed:
+            self._priority_pending = True  # applied by the control thread before its next cycle
         if changed & {'position_min', 'position_max'}:
             self._core.set_limits(bl.motors_from_params(new))
         self._core.slew = self._slew(new)  # one immutable snapshot, like the parameters

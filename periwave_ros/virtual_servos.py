@@ -22,6 +22,7 @@ import sys
 from typing import List, Optional
 
 from periwave_ros.core import control_table as ct
+from periwave_ros.core import realtime
 from periwave_ros.core import virtual_bus as vb
 from periwave_ros.core.virtual_bus import VirtualBus
 
@@ -78,6 +79,10 @@ def build_parser() -> argparse.ArgumentParser:
                              'start state if missing')
     parser.add_argument('--parent-pid', type=int, default=None, metavar='PID',
                         help='stop when process PID ends (bringup passes its own PID)')
+    parser.add_argument('--priority', type=int, default=0, metavar='N',
+                        help='serve under SCHED_FIFO at priority N (1-99), as servos with '
+                             'processors of their own answer whatever else this machine runs; '
+                             '0 (default): normal scheduling')
     return parser
 
 
@@ -211,6 +216,14 @@ def main(argv: Optional[List[str]] = None) -> int:
     except (ValueError, KeyError) as error:
         print(f'virtual_servos: {error}', file=sys.stderr)
         return 2
+    if not 0 <= args.priority <= realtime.MAX_PRIORITY:
+        print(f'virtual_servos: --priority = {args.priority}: must be within '
+              f'[0, {realtime.MAX_PRIORITY}]', file=sys.stderr)
+        return 2
+    scheduling = realtime.apply_thread_priority(args.priority)  # the bus's threads inherit it
+    if scheduling.problem:
+        print(f'virtual_servos: --priority {args.priority}: {scheduling.problem}; serving '
+              f'under {scheduling.text}', file=sys.stderr, flush=True)
     stop = stop_on_signals('virtual_servos', args.parent_pid)
     if stop is None:
         return 1
@@ -232,6 +245,7 @@ def main(argv: Optional[List[str]] = None) -> int:
               f'{baud} bit/s on {bus.pty_path}'
               + (f' (linked at {args.link})' if args.link else '')
               + (', paced' if args.pace else '')
+              + (f', {scheduling.text}' if args.priority and not scheduling.problem else '')
               + f'; units plugged in: {bus.connected_units or "none"}; Ctrl-C to stop',
               file=sys.stderr, flush=True)
         said: List[str] = []

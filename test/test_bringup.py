@@ -146,6 +146,11 @@ def reap(process, mark):
     (['--return-delay-us', '-5'], ['--return-delay-us = -5.0', '[0, 508] us']),
     (['--return-delay-us', '600'], ['--return-delay-us = 600.0', '[0, 508] us']),
     (['--homing-timeout', '0'], ['--homing-timeout = 0.0', 'above 0']),
+    # SCHED_FIFO priorities are 1..99
+    (['--virtual-bus-priority', '100'], ['--virtual-bus-priority = 100', '[0, 99]']),
+    (['--virtual-bus-priority', '-1'], ['--virtual-bus-priority = -1', '[0, 99]']),
+    (['--virtual-bus-priority', '50', '--port', '/dev/null'],
+     ['--virtual-bus-priority = 50', 'only for the bare virtual bus']),
 ])
 def test_a_bad_option_is_one_line_with_value_and_bound(tmp_path, options, expected):
     env = fresh_domain_env()

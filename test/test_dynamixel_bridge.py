@@ -23,6 +23,7 @@ from periwave_ros import dynamixel_bridge
 from periwave_ros.core import bridge_logic as bl
 from periwave_ros.core import control_table as ct
 from periwave_ros.core import params as P
+from periwave_ros.core import realtime
 from periwave_ros.core.dxl_bus import DxlBus, ServoState
 from periwave_ros.core.virtual_bus import VirtualBus
 from periwave_ros.dynamixel_bridge import BridgeStartupError, DynamixelBridgeNode
@@ -432,6 +433,95 @@ def test_goal_phase_leaves_a_publisher_faster_than_the_rate_alone(arrivals):
     assert phase.shift(0.01, 0.01, 0.004) == 0.0
     phase.goal_arrived(0.012)  # one goal in the next cycle: steered again
     assert phase.shift(0.02, 0.01, 0.004) != 0.0
+
+
+def in_a_thread(function):
+    """Run ``function`` in a new thread (its scheduling is the thread's own); return its result."""
+    result = []
+    worker = threading.Thread(target=lambda: result.append(function()))
+    worker.start()
+    worker.join(10.0)
+    return result[0]
+
+
+def fifo_granted(priority):
+    """Return True if this process may put a thread under SCHED_FIFO at ``priority``."""
+    return not in_a_thread(lambda: realtime.apply_thread_priority(priority).problem)
+
+
+@pytest.mark.parametrize('priority', [1, 50, 99])
+def test_a_thread_priority_is_what_the_os_then_reports_and_zero_gives_it_back(priority):
+    def run():
+        started = realtime.thread_scheduling()
+        asked = realtime.apply_thread_priority(priority, started)
+        during = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+        back = realtime.apply_thread_priority(0, started)
+        return started, asked, during, back, realtime.thread_scheduling()
+
+    started, asked, during, back, after = in_a_thread(run)
+    if asked.problem:  # refused: the thread kept what it had, and the text says why
+        assert during == started
+        assert f'SCHED_FIFO {priority} refused' in asked.problem and 'rtprio' in asked.problem
+    else:
+        assert during == (os.SCHED_FIFO, priority)
+        assert asked.text == f'SCHED_FIFO {priority}'
+    assert back.problem == '' and after == started  # 0: the scheduling it started with
+    assert back.text == 'SCHED_OTHER'
+
+
+def test_a_refused_priority_names_the_priority_and_the_limit():
+    # a child without the right: RLIMIT_RTPRIO 0, and no longer root (which may ignore it)
+    read_fd, write_fd = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: report and leave at once
+        try:
+            import resource
+            resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+            if os.geteuid() == 0:
+                os.setgid(65534)
+                os.setuid(65534)
+            result = realtime.apply_thread_priority(40)
+            policy = os.sched_getscheduler(0)
+            os.write(write_fd, repr((result.text, result.problem, policy)).encode())
+        finally:
+            os._exit(0)
+    os.close(write_fd)
+    with os.fdopen(read_fd) as reader:
+        text, problem, policy = eval(reader.read())  # noqa: S307 (our own child's repr)
+    os.waitpid(pid, 0)
+    assert policy == os.SCHED_OTHER and text == 'SCHED_OTHER'
+    assert problem.startswith('SCHED_FIFO 40 refused by the OS (Operation not permitted)')
+    assert 'rtprio limit of at least 40' in problem and 'this process has 0' in problem
+
+
+@pytest.mark.parametrize('priority', [-1, 100])
+def test_a_priority_outside_the_fifo_range_is_refused(priority):
+    with pytest.raises(ValueError, match=rf'priority {priority}: outside \[0, 99\]'):
+        realtime.apply_thread_priority(priority)
+
+
+def test_a_refused_priority_makes_the_bus_diagnostic_warn():
+    core = core_running()
+    args = {'port': 'p', 'baud': 1, 'control_rate': 100.0, 'wire_time_s': 0.0}
+    granted = bl.bridge_diagnostic(core, bl.CycleStats(), **args,
+                                   scheduling=realtime.Scheduling('SCHED_FIFO 50'))
+    refused = bl.bridge_diagnostic(core, bl.CycleStats(), **args, scheduling=realtime.Scheduling(
+        'SCHED_OTHER', 'SCHED_FIFO 50 refused by the OS (Operation not permitted)'))
+    assert granted.level == bl.OK
+    assert dict(granted.values)['control_thread_scheduling'] == 'SCHED_FIFO 50'
+    assert refused.level == bl.WARN
+    assert 'control thread: SCHED_FIFO 50 refused' in refused.message
+    assert dict(refused.values)['control_thread_scheduling'] == 'SCHED_OTHER'
+
+
+def test_every_key_of_the_diagnostics_is_documented():
+    text = open(os.path.join(REPO, 'msg_docs', 'diagnostics.md')).read()
+    core = core_running()
+    bus = bl.bridge_diagnostic(core, bl.CycleStats(), port='p', baud=1, control_rate=1.0,
+                               wire_time_s=0.0)
+    motor = bl.motor_diagnostic(next(iter(core.status.values())))
+    missing = [key for key, _ in bus.values + motor.values if f'`{key}`' not in text]
+    assert not missing, f'keys not in msg_docs/diagnostics.md: {missing}'
 
 
 def test_motor_diagnostic_decodes_errors():
@@ -1268,6 +1358,45 @@ def test_parameters_through_the_parameter_service(rig):
     assert results[0].successful
     made.h.spin_until(lambda: made.registers(ct.PROFILE_VELOCITY) == [
         ct.rad_s_to_velocity_raw(2.0)] * 8, 5, 'the new profile on the servos')
+
+
+def test_control_thread_priority_is_applied_live_and_said_in_the_diagnostics(rig):
+    # ros2 param set /dynamixel_bridge control_thread_priority 30, then 0, then out of range
+    made = rig(torque_policy='on_start')
+    made.wait_state('holding')
+
+    def control_thread():
+        tid = made.node._cycle_thread.native_id
+        return os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
+
+    def diagnosed(text):
+        made.h.spin_until(lambda: made.diagnostic('bus')[1]['control_thread_scheduling']
+                          == text, 10, f'control_thread_scheduling {text!r}')
+        return made.diagnostic('bus')[0].level[0]  # DiagnosticStatus.level is a byte
+
+    assert control_thread()[0] == os.SCHED_OTHER
+    assert diagnosed('SCHED_OTHER') == bl.OK
+    granted = fifo_granted(30)
+    results = made.h.set_params('dynamixel_bridge', control_thread_priority=30)
+    assert results[0].successful, results[0].reason
+    if granted:
+        assert diagnosed('SCHED_FIFO 30') == bl.OK
+        assert control_thread() == (os.SCHED_FIFO, 30)
+    else:  # this machine refuses it: the bus WARNs and says why, the cycle runs on
+        made.h.spin_until(lambda: made.diagnostic('bus')[0].level[0] == bl.WARN, 10, 'WARN')
+        status = made.diagnostic('bus')[0]
+        assert 'SCHED_FIFO 30 refused' in status.message and control_thread()[0] == \
+            os.SCHED_OTHER
+    results = made.h.set_params('dynamixel_bridge', control_thread_priority=0)
+    assert results[0].successful, results[0].reason
+    assert diagnosed('SCHED_OTHER') == bl.OK and control_thread()[0] == os.SCHED_OTHER
+    results = made.h.set_params('dynamixel_bridge', control_thread_priority=100)
+    assert not results[0].successful
+    reason = results[0].reason  # rclpy's own range check, from the descriptor
+    assert 'control_thread_priority' in reason and 'Max: 99' in reason and '100' in reason
+    cycles = made.node.stats.cycles
+    made.h.spin_for(0.3)
+    assert made.node.stats.cycles > cycles  # the cycle ran on through all of it
 
 
 # -- exit paths --------------------------------------------------------------------------------

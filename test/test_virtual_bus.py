@@ -1091,6 +1091,44 @@ def test_virtual_servos_factory_preset_with_a_control_file(tmp_path):
         assert process.wait(timeout=10) == 0
 
 
+def virtual_servos(*options):
+    return subprocess.Popen(
+        [sys.executable, '-m', 'periwave_ros.virtual_servos', '--ids', '1-2'] + list(options),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def test_virtual_servos_serve_under_the_priority_asked_for():
+    """``--priority 20``: every thread of the bus under SCHED_FIFO 20, or a line saying why not."""
+    process = virtual_servos('--priority', '20')
+    try:
+        device = process.stdout.readline().strip()
+        port = PatientPort(device)
+        assert port.openPort() and port.setBaudRate(1_000_000)
+        assert PacketHandler(2.0).ping(port, 1)[1] == COMM_SUCCESS  # it serves either way
+        port.closePort()
+        said = process.stderr.readline()
+        threads = [int(tid) for tid in os.listdir(f'/proc/{process.pid}/task')]
+        policies = {(os.sched_getscheduler(t), os.sched_getparam(t).sched_priority)
+                    for t in threads}
+        if 'refused' in said:
+            assert 'SCHED_FIFO 20 refused' in said and policies == {(os.SCHED_OTHER, 0)}
+        else:
+            assert ', SCHED_FIFO 20;' in said and policies == {(os.SCHED_FIFO, 20)}, said
+            assert len(threads) >= 2  # the serving thread too, not only the main one
+    finally:
+        process.terminate()
+        assert process.wait(timeout=10) == 0
+
+
+@pytest.mark.parametrize('priority', ['100', '-3'])
+def test_virtual_servos_refuse_a_priority_outside_the_fifo_range(priority):
+    process = virtual_servos('--priority', priority)
+    out, err = process.communicate(timeout=30)
+    assert process.returncode == 2 and out == ''
+    assert err.strip() == f'virtual_servos: --priority = {priority}: must be within [0, 99]'
+
+
 def test_sdk_baud_rates_are_the_ones_the_port_handler_opens():
     """One home for the baud-rate tables: the SDK subset of the 2XL430's codes."""
     port = PortHandler('/nonexistent')

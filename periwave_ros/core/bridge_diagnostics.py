@@ -6,6 +6,7 @@ from periwave_ros.core import control_table as ct
 from periwave_ros.core.bridge_core import BridgeCore, BridgeState
 from periwave_ros.core.cycle_stats import CycleStats
 from periwave_ros.core.motors import MotorStatus
+from periwave_ros.core.realtime import Scheduling
 
 
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
@@ -75,13 +76,20 @@ BUS_STATUS_NAME = 'dynamixel_bridge: bus'  # the status of the bridge as a whole
 
 
 def bridge_diagnostic(core: BridgeCore, stats: CycleStats, *, port: str, baud: int,
-                      control_rate: float, wire_time_s: float) -> DiagnosticContent:
-    """Return the diagnostic status of the bridge as a whole."""
+                      control_rate: float, wire_time_s: float,
+                      scheduling: Scheduling = Scheduling('unknown')) -> DiagnosticContent:
+    """
+    Return the diagnostic status of the bridge as a whole.
+
+    ``scheduling`` is what the control thread runs under; its problem (a real-time priority
+    asked for and refused) makes the status WARN.
+    """
     state = core.state
     many_missed = stats.cycles > 0 and stats.missed > MISSED_CYCLES_WARN * stats.cycles
     if state in (BridgeState.FAULT, BridgeState.PORT_LOST) or core.faulted_ids:
         level = ERROR  # a fault latched under ESTOP is still an error
-    elif state in (BridgeState.ESTOP, BridgeState.STARTING) or many_missed:
+    elif state in (BridgeState.ESTOP, BridgeState.STARTING) or many_missed or \
+            scheduling.problem:
         level = WARN
     else:
         level = OK
@@ -104,10 +112,13 @@ def bridge_diagnostic(core: BridgeCore, stats: CycleStats, *, port: str, baud: i
         ('stale_holds', str(core.stale_holds)),
         ('faults_seen', str(len(core.faults_seen))),
         ('catching_up', core.catch_up_text() or 'none'),
+        ('control_thread_scheduling', scheduling.text),
     ]
     message = core.state_text
     if core.catching_up:
         message += f' (goal jump, catching up: {", ".join(core.catching_up)})'
     if many_missed:
         message += f' ({stats.missed} of {stats.cycles} cycles late)'
+    if scheduling.problem:
+        message += f' (control thread: {scheduling.problem})'
     return DiagnosticContent(level, BUS_STATUS_NAME, message, port, values)

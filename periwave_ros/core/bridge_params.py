@@ -87,6 +87,13 @@ BRIDGE_SPECS = (
     P.ParamSpec('diagnostics_period', P.FLOAT, 1.0,
                 'Period of /diagnostics and of the slow poll (voltage, temperature, '
                 'watchdog).', 's', minimum=0.1, maximum=60.0, read_only=True),
+    P.ParamSpec('control_thread_priority', P.INT, 0,
+                'Real-time priority of the control thread: 1-99 puts it under SCHED_FIFO at '
+                'that priority (woken for its deadline ahead of every normal thread, which a '
+                '200 Hz cycle on a loaded machine needs; the OS must allow it: root, '
+                'CAP_SYS_NICE or an rtprio limit); 0 leaves the scheduling the process was '
+                'started with. A priority the OS refuses is logged and makes the bus '
+                'diagnostic WARN; the cycle runs on.', '', minimum=0, maximum=99),
 )
 
 
