@@ -20,6 +20,7 @@ The port is opened with an exclusive lock, so a second bridge on the same port i
 import contextlib
 import os
 import select
+import struct
 import termios
 import threading
 import time
@@ -636,12 +637,10 @@ class DxlBus:
         """
         result = self.sync_read(ct.STATE_BLOCK_START, ct.STATE_BLOCK_LENGTH, ids)
         states = {}
+        unpack, alerts = _STATE_BLOCK.unpack_from, result.alerts
         for dxl_id, payload in result.data.items():
-            states[dxl_id] = ServoState(
-                position=_field(ct.PRESENT_POSITION, payload),
-                velocity=_field(ct.PRESENT_VELOCITY, payload),
-                load=_field(ct.PRESENT_LOAD, payload),
-                hardware_alert=result.alerts[dxl_id])
+            load, velocity, position = unpack(payload)
+            states[dxl_id] = ServoState(position, velocity, load, alerts[dxl_id])
         return states, result.errors
 
     def read_entry_all(self, name: EntryLike, ids: Optional[Sequence[int]] = None):
@@ -652,6 +651,15 @@ class DxlBus:
         return values, result.errors
 
 
-def _field(item: ct.Entry, block: bytes, start: int = ct.STATE_BLOCK_START) -> int:
-    offset = item.address - start
-    return ct.decode(item, block[offset:offset + item.size])
+def _block_layout(items: Sequence[ct.Entry]) -> struct.Struct:
+    """Return the struct of consecutive entries (little-endian, signed as each entry says)."""
+    codes = {(1, False): 'B', (1, True): 'b', (2, False): 'H', (2, True): 'h',
+             (4, False): 'I', (4, True): 'i'}
+    for before, after in zip(items, items[1:]):
+        if before.end != after.address:
+            raise ValueError(f'{before.name} and {after.name} are not consecutive')
+    return struct.Struct('<' + ''.join(codes[item.size, item.signed] for item in items))
+
+
+# PRESENT_LOAD, PRESENT_VELOCITY, PRESENT_POSITION: the state block, unpacked in one call
+_STATE_BLOCK = _block_layout((ct.PRESENT_LOAD, ct.PRESENT_VELOCITY, ct.PRESENT_POSITION))

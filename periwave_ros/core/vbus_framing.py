@@ -56,13 +56,16 @@ _CRC_TABLE = _crc_table()
 
 def crc16(data: Iterable[int], crc: int = 0) -> int:
     """Return the Dynamixel CRC-16 (CRC-16-IBM, polynomial 0x8005, no reflection) of data."""
+    table = _CRC_TABLE
     for byte in data:
-        crc = ((crc << 8) ^ _CRC_TABLE[((crc >> 8) ^ byte) & 0xFF]) & 0xFFFF
+        crc = ((crc << 8) & 0xFF00) ^ table[(crc >> 8) ^ byte]
     return crc
 
 
 def stuff(region: bytes) -> bytes:
     """Insert 0xFD after every 0xFF 0xFF 0xFD in the instruction..parameter region."""
+    if HEADER not in region:
+        return bytes(region)  # the usual case: no header pattern, nothing to stuff
     out = bytearray()
     for index, byte in enumerate(region):
         out.append(byte)
@@ -73,6 +76,8 @@ def stuff(region: bytes) -> bytes:
 
 def unstuff(region: bytes) -> bytes:
     """Remove the 0xFD that stuffing added after each 0xFF 0xFF 0xFD."""
+    if HEADER not in region:
+        return bytes(region)  # the usual case: no header pattern, nothing was stuffed
     out = bytearray()
     skip = False
     for index, byte in enumerate(region):
