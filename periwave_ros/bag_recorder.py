@@ -28,6 +28,7 @@ from periwave_ros.core import recording as R
 from periwave_ros.core.bag import BagError, BagWriteError, BagWriter, new_bag_dir
 from periwave_ros.core.bag import parameter_snapshot
 from periwave_ros.core.bag import TRIAL_METADATA_NAME
+from periwave_ros.ros_graph import INTAKE_SUFFIX
 from periwave_ros.ros_main import run_node, ServiceCalls
 from periwave_ros.ros_params import NodeParameters
 from rcl_interfaces.srv import GetParameters, ListParameters
@@ -136,7 +137,7 @@ class BagRecorder(Node):
         self.create_service(Trigger, '~/split', self._on_split)
         # The recording subscriptions live on a node no executor spins (see _on_take_timer).
         self._intake = rclpy.create_node(
-            f'{self.get_name()}_intake', namespace=self.get_namespace(), context=self.context,
+            self.get_name() + INTAKE_SUFFIX, namespace=self.get_namespace(), context=self.context,
             use_global_arguments=False, start_parameter_services=False, enable_rosout=False)
         self._take_timer = self.create_timer(TAKE_PERIOD_S, self._on_take_timer)
         self._flush_timer = self.create_timer(p.flush_period, self._on_flush_timer)

@@ -3,6 +3,7 @@
 from typing import Iterable, List
 
 UNKNOWN_NAME = '_NODE_NAME_UNKNOWN_'  # rmw's name for a node whose name is not discovered yet
+INTAKE_SUFFIX = '_intake'  # bag_recorder's subscriptions live on a node '<its name>_intake'
 
 
 def node_names(endpoints: Iterable) -> str:
@@ -23,11 +24,12 @@ def unrecorded(node, topics: Iterable[str], recorder: str = 'bag_recorder') -> L
     A recorder in another process subscribes to a topic once discovery shows it, and the
     subscription is matched a moment later: what is published meanwhile is not recorded.
     """
+    names = (recorder, recorder + INTAKE_SUFFIX)  # the recorder subscribes on its intake node
     missing = []
     for topic in topics:
         if not node.get_publishers_info_by_topic(topic):
             continue
-        if not any(info.node_name == recorder
+        if not any(info.node_name in names
                    for info in node.get_subscriptions_info_by_topic(topic)):
             missing.append(topic)
     return missing

@@ -61,6 +61,14 @@ def test_main_job_exits_zero_after_the_cycles(trial):
     assert 'torque off' in output
 
 
+def test_the_recorder_is_seen_subscribed_to_the_motor_path_at_once(trial):
+    # The recorder's subscriptions live on its intake node (bag_recorder_intake): bringup looked
+    # for bag_recorder, waited its full 30 s before every trial, then warned that the start of
+    # the trial may be missing from the bag, while the recorder had it all along.
+    status, output, *_ = trial
+    assert 'has not subscribed' not in output, output[-3000:]
+
+
 def test_the_summary_gives_the_bridge_processes_own_cycle_figures(trial):
     # the bridge runs in a process of its own: its figures come from its diagnostics, taken
     # after the trial (a 1-cycle trial at 0.15 Hz runs ~11 s: over a thousand cycles at 100 Hz)

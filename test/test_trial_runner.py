@@ -157,6 +157,8 @@ def test_servo_fault_mid_trial_aborts_that_trial_and_loses_nothing_else(stack, t
         if process.poll() is None:
             process.kill()
     assert 'gait paused' not in ''.join(out.lines)
+    # the recorder subscribes on its intake node: seen at once, no false warning
+    assert 'has not subscribed' not in ''.join(out.lines)
     records = trial_records(tmp_path / 'bags')
     assert sorted(records) == [1, 2]
     bag1, first = records[1]
