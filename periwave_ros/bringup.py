@@ -36,7 +36,7 @@ import sys
 import tempfile
 import threading
 import time
-from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Set, Tuple
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
@@ -46,8 +46,9 @@ from periwave_ros.core import config
 from periwave_ros.core import control_table as ct
 from periwave_ros.core import realtime
 from periwave_ros.core.bag import BagError
-from periwave_ros.core.bridge_diagnostics import BUS_STATUS_NAME
+from periwave_ros.core.bridge_diagnostics import BUS_STATUS_NAME, SERVO_HARDWARE_PREFIX
 from periwave_ros.core.bridge_logic import BRIDGE_TABLE
+from periwave_ros.core.dxl_bus import DxlBus, DxlError
 from periwave_ros.core.params import check_value, ParamError
 from periwave_ros.core.recording import DEFAULT_MOCAP_TOPIC
 from periwave_ros.core.tracking import TrackingStats
@@ -128,6 +129,7 @@ class TrialMonitor(Node):
         # the bridge's own figures (its diagnostics, 1-2 Hz), and when they last came
         self.bridge_figures: Dict[str, str] = {}
         self.bridge_figures_at: Optional[float] = None
+        self.servo_ids: Set[int] = set()  # the IDs the bridge reports on (its motor statuses)
         self._processes: List[Tuple[str, subprocess.Popen]] = []
         self.create_subscription(JointState, 'joint_targets', self._on_target, 50)
         self.create_subscription(JointState, 'joint_states', self._on_measured, 50)
@@ -257,6 +259,8 @@ class TrialMonitor(Node):
             if status.name == BUS_STATUS_NAME:
                 self.bridge_figures = {value.key: value.value for value in status.values}
                 self.bridge_figures_at = time.monotonic()
+            elif status.hardware_id.startswith(SERVO_HARDWARE_PREFIX):
+                self.servo_ids.add(int(status.hardware_id[len(SERVO_HARDWARE_PREFIX):]))
             if status.level >= DiagnosticStatus.ERROR:
                 text = f'{status.name}: {status.message}'
                 if text not in self.faults:
@@ -497,6 +501,7 @@ LAYOUTS = ('single', 'bridge_alone', 'motor_path', 'bridge_process')
 BRIDGE_CHILD = '--bridge-child'  # python -m periwave_ros.bringup --bridge-child PID --ros-args ..
 BRIDGE_PROCESS_START_S = 30.0  # imports, DDS and the bridge's start-up (ping, profiles), loaded
 BRIDGE_PROCESS_STOP_S = 10.0  # its exit path: torque off confirmed by every servo, port closed
+PORT_TORQUE_OFF_MARGIN_S = 0.05  # patient replies when bringup turns torque off on the port itself
 # the gait ticks this long before the bridge's control cycle: time for the targets to pass the
 # kinematics and reach the bridge (about 1 ms here), so the cycle writes goals stamped
 # GAIT_LEAD_S before, not up to a period before
@@ -878,11 +883,14 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
             ended = bridge_process.poll() is not None  # not stopped by us
             problem = stop_bridge_process(bridge_process)
             if ended and bridge_came_up:
-                # nobody holds the port now: the servos keep their torque and last goal
-                problem = (f'{problem or "the bridge process ended"} during the trial: torque '
-                           'off not confirmed (the servos hold their last goal; turn torque '
-                           'off by hand or power them down)')
+                problem = f'{problem or "the bridge process ended"} during the trial'
             if problem is not None and bridge_came_up:  # a start-up failure is said above
+                # nobody holds the port now: the servos would keep their torque and last goal
+                confirmed, text = torque_off_on_port(port, args.baud, monitor.servo_ids)
+                problem += '; ' + (
+                    f'bringup turned torque off through the port itself: {text}' if confirmed
+                    else f'torque off not confirmed ({text}; the servos hold their last goal: '
+                    'turn torque off by hand or power them down)')
                 print(f'[ERROR] {problem}', file=sys.stderr)
                 status = status or 1
         if recorder_process is not None:
@@ -898,6 +906,43 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
         print(f'interrupted by {interrupted}: {torque_text}; '
               + bag_text(bag_path), file=sys.stderr)
     return status
+
+
+def torque_off_on_port(port: str, baud: int, expected: Iterable[int] = ()) -> Tuple[bool, str]:
+    """
+    Turn torque off on the port itself, once the bridge process has ended and let it go.
+
+    The last resort of a trial whose bridge died: a broadcast write of TORQUE_ENABLE 0, a
+    broadcast ping to find who is on the bus, then a confirmed write of 0 and a read back for
+    each servo found or ``expected`` (those the bridge reported on). Return (confirmed, what was
+    done): confirmed only if there was a servo to turn off and every one reads torque off.
+    """
+    bus = DxlBus(port, baud, timeout_margin=PORT_TORQUE_OFF_MARGIN_S, retries=2)
+    try:
+        bus.open_port()
+    except DxlError as error:
+        return False, f'cannot open the port: {error}'
+    try:
+        errors = bus.torque_off_all(ids=())  # the broadcast first: no servo waits for a ping
+        found = sorted(set(bus.broadcast_ping()) | set(expected))
+        errors += bus.torque_off_all(found)
+        still_on = []
+        for dxl_id in found:
+            try:
+                if bus.read(dxl_id, ct.TORQUE_ENABLE) != 0:
+                    still_on.append(str(dxl_id))
+            except DxlError as error:
+                errors.append(error)
+                still_on.append(f'{dxl_id} (no answer)')
+    except DxlError as error:
+        return False, f'{port}: {error}'
+    finally:
+        bus.close(torque_off=False)
+    if not found:
+        return False, 'no servo answered a broadcast ping' + (f' ({errors[0]})' if errors else '')
+    if still_on:
+        return False, ('torque off broadcast, but not read back from ID ' + ', '.join(still_on))
+    return True, 'torque off, read back from IDs ' + ', '.join(str(i) for i in found)
 
 
 def torque_off(monitor: TrialMonitor) -> Tuple[bool, str]:

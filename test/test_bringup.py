@@ -247,26 +247,46 @@ def test_sigkill_of_bringup_mid_trial_leaves_every_servo_with_torque_off(tmp_pat
         bus.close()
 
 
-def test_a_bridge_process_that_dies_mid_trial_ends_the_trial_as_a_fault(tmp_path):
-    env = fresh_domain_env()
+@pytest.mark.parametrize('silent', [(), (3,)])
+def test_a_bridge_process_that_dies_mid_trial_ends_the_trial_with_torque_off(tmp_path, silent):
+    # A SIGKILLed bridge cannot turn torque off, and nobody held the port after it: the servos
+    # kept their torque and last goal. bringup now opens the port and turns torque off itself,
+    # and says it confirmed only what it read back. A virtual bus of the test's own (--port),
+    # read after bringup is gone, as a real robot's bus outlives it.
+    bus = VirtualBus(list(range(1, 9))).start()
+    env = fresh_domain_env(HOME=str(tmp_path))
     mark = env['PERIWAVE_TEST_MARK']
-    process = start_bringup(tmp_path, '--no-record', '--cycles', '5', env=env)
+    process = start_bringup(tmp_path, '--no-record', '--cycles', '5', '--port',
+                            bus.device_path, env=env)
     try:
         lines = read_until(process, 'walking')
+        assert [bus.axis(i).register(ct.TORQUE_ENABLE) for i in bus.ids] == [1] * 8
         bridge = [pid for pid in marked_processes(mark)
                   if bringup_module.BRIDGE_CHILD in describe([pid])[0]]
         assert len(bridge) == 1, describe(marked_processes(mark))
+        for dxl_id in silent:
+            bus.set_silent(dxl_id)  # stops answering: it cannot be confirmed, nor reached
         os.kill(bridge[0], signal.SIGKILL)
         rest, _ = process.communicate(timeout=60)
         output = ''.join(lines) + rest
         assert process.returncode == 1, output[-3000:]
         assert ('fault during the trial: the dynamixel_bridge process ended (exit status -9)'
                 in output), output[-3000:]
-        assert 'torque off not confirmed' in output, output[-3000:]  # nobody holds the port
         assert 'Traceback' not in output, output[-3000:]
+        answering = [i for i in bus.ids if i not in silent]
+        assert [bus.axis(i).register(ct.TORQUE_ENABLE) for i in answering] == [0] * len(
+            answering), output[-3000:]
+        if silent:  # the broadcast reached it too, but nothing read that back: not confirmed
+            assert ('torque off not confirmed (torque off broadcast, but not read back from ID '
+                    '3 (no answer)') in output, output[-3000:]
+            assert 'bringup turned torque off' not in output, output[-3000:]
+        else:
+            assert ('bringup turned torque off through the port itself: torque off, read back '
+                    'from IDs 1, 2, 3, 4, 5, 6, 7, 8') in output, output[-3000:]
         assert_all_gone(mark, 'the trial ended')
     finally:
         reap(process, mark)
+        bus.close()
 
 
 @pytest.mark.parametrize('silent, status', [((), 0), ((3,), 1)])

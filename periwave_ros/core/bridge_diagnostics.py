@@ -13,6 +13,7 @@ OK, WARN, ERROR, STALE = 0, 1, 2, 3
 TEMPERATURE_WARN_C = 60
 VOLTAGE_WARN_RANGE_V = (9.5, 12.6)
 SUCCESS_RATE_WARN = 0.99
+SERVO_HARDWARE_PREFIX = 'dynamixel:'  # a motor status's hardware_id: this, then its ID
 MISSED_CYCLES_WARN = 0.01  # fraction of late cycles that makes the bridge status WARN
 
 
@@ -69,7 +70,7 @@ def motor_diagnostic(motor_status: MotorStatus) -> DiagnosticContent:
         ('last_error', motor_status.last_error or 'none'),
     ]
     return DiagnosticContent(level, f'dynamixel_bridge: {motor.name}', message,
-                             f'dynamixel:{motor.dxl_id}', values)
+                             f'{SERVO_HARDWARE_PREFIX}{motor.dxl_id}', values)
 
 
 BUS_STATUS_NAME = 'dynamixel_bridge: bus'  # the status of the bridge as a whole
