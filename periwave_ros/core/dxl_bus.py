@@ -651,15 +651,6 @@ class DxlBus:
         return values, result.errors
 
 
-def _block_layout(items: Sequence[ct.Entry]) -> struct.Struct:
-    """Return the struct of consecutive entries (little-endian, signed as each entry says)."""
-    codes = {(1, False): 'B', (1, True): 'b', (2, False): 'H', (2, True): 'h',
-             (4, False): 'I', (4, True): 'i'}
-    for before, after in zip(items, items[1:]):
-        if before.end != after.address:
-            raise ValueError(f'{before.name} and {after.name} are not consecutive')
-    return struct.Struct('<' + ''.join(codes[item.size, item.signed] for item in items))
-
-
-# PRESENT_LOAD, PRESENT_VELOCITY, PRESENT_POSITION: the state block, unpacked in one call
-_STATE_BLOCK = _block_layout((ct.PRESENT_LOAD, ct.PRESENT_VELOCITY, ct.PRESENT_POSITION))
+# the state block, 126..135, unpacked in one call: PRESENT_LOAD (2 bytes), PRESENT_VELOCITY
+# (4) and PRESENT_POSITION (4), consecutive, little-endian, all signed
+_STATE_BLOCK = struct.Struct('<hii')
