@@ -26,11 +26,16 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-serial</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-pandas</exec_depend>
   <!-- the ROBOTIS SDK is released for Jazzy as the ROS package dynamixel_sdk -->
   <exec_depend>dynamixel_sdk</exec_depend>
-  <!-- The Python packages mcap and mcap-ros2-support (and rosbags, for the tests), and the
-       twin's mujoco and dask[distributed], have no rosdep key we could confirm; they are
-       installed with pip, see the README. -->
+  <!-- pip-only: these Python distributions have no rosdep key we could confirm; they are
+       installed with pip (setup.py install_requires, requirements.txt, the README):
+       mcap mcap-ros2-support mujoco dask[distributed] optuna cma foxglove-sdk
+       (and, for the tests, rosbags websocket-client) -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>

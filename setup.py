@@ -36,9 +36,28 @@ setup(
         ('share/' + PACKAGE + '/params/twin', glob('params/twin/*.yaml')),
         ('share/' + PACKAGE + '/msg_docs', glob('msg_docs/*.md')),
         ('share/' + PACKAGE + '/foxglove', glob('share/foxglove/*.json')),
+        ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
     ],
-    install_requires=['setuptools', 'numpy', 'PyYAML', 'dynamixel-sdk', 'mcap',
-                      'mcap-ros2-support', 'pyserial'],
+    # every third-party distribution the package imports, one a line so that additions merge
+    # (test/test_packaging.py checks them against an ast walk of periwave_ros/, requirements.txt,
+    # which pins the versions the tests ran with, and package.xml)
+    install_requires=[
+        'setuptools',
+        'numpy>=1.26',
+        'PyYAML>=6.0',
+        'pyserial>=3.5',
+        'dynamixel-sdk',
+        'mcap',
+        'mcap-ros2-support',
+        'matplotlib',  # analyze's figures, the twin's renders
+        'scipy',  # the analysis
+        'pandas',  # the analysis
+        'mujoco',  # the digital twin
+        'dask[distributed]',  # twin sweeps on a cluster
+        'optuna',  # fitting the twin's model
+        'cma',  # fitting the twin's model
+        'foxglove-sdk',  # bringup --foxglove
+    ],
     zip_safe=True,
     maintainer='periwave_ros maintainers',
     maintainer_email='maintainers@periwave-ros.org',
