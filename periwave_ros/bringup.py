@@ -40,6 +40,7 @@ from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Set, Tuple
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
+from periwave_ros import foxglove_live
 from periwave_ros import trial_runner
 from periwave_ros.cable_kinematics import CableKinematicsNode
 from periwave_ros.core import config
@@ -323,8 +324,24 @@ def parse_args(argv):
                         help='run a whole protocol (a file, or a shipped name such as smoke) '
                         'instead of one trial: one bag per trial under --bag-dir; the gait '
                         'options above do not apply (the protocol sets them per trial)')
+    parser.add_argument('--foxglove', metavar='PORT', type=_foxglove_port, nargs='?',
+                        const=foxglove_live.DEFAULT_PORT, default=None,
+                        help='serve the trial live to the Foxglove app over its WebSocket '
+                        f'protocol on PORT (default {foxglove_live.DEFAULT_PORT}; 0: a free '
+                        'one) with a robot_markers node for its 3D panel: '
+                        'periwave_ros/foxglove_live.py')
     trial_runner.add_session_arguments(parser)
     return parser.parse_args(argv)
+
+
+def _foxglove_port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f'{text!r}: a TCP port within [0, 65535] (0: a free one)')
+    return port
 
 
 # bringup option -> the gait_generator parameter it sets (checked against that spec)
@@ -735,6 +752,11 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
         # before any node of ours publishes: a second stack would drive these motors, and
         # our gait would drive its motors
         check_domain(monitor, allow=args.allow_shared_domain)
+        if args.foxglove is not None:  # the live view, on an executor thread of its own
+            try:
+                nodes += foxglove_live.start(context, args.foxglove, spinners)
+            except foxglove_live.FoxgloveLiveError as error:
+                raise TrialError(str(error)) from None
         port = args.port
         if port is None:
             bus, port = start_virtual_servos(args)
