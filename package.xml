@@ -34,8 +34,11 @@
        installed with pip (setup.py install_requires, requirements.txt, the README):
        mcap mcap-ros2-support mujoco dask[distributed] optuna cma foxglove-sdk
        (and, for the tests, rosbags websocket-client) -->
+  <!-- launch/periwave.launch.py: launch_ros's lifecycle events; `ros2 service call` for the
+       virtual robot's calibration -->
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
+  <exec_depend>ros2service</exec_depend>
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>
