@@ -120,8 +120,7 @@ def package_xml():
 
 
 def declared():
-    """Return the canonical names of install_requires (``dask[distributed]`` also brings
-    ``distributed``)."""
+    """Return the canonical names of install_requires (``dask[distributed]`` adds distributed)."""
     names = {requirement_name(r) for r in install_requires()}
     if 'dask' in names and any('dask[distributed]' in r for r in install_requires()):
         names.add('distributed')
