@@ -121,7 +121,8 @@ def _stack(context):
         said = []
 
         def on_bus_output(event):
-            if said or not launch_plan.device_path_printed(event.text.decode(errors='replace')):
+            text = event.text.decode(errors='replace')
+            if said or not launch_plan.device_path_printed(text, link):
                 return None
             said.append(True)  # serving now: the bridge may open the link
             return [_transition(bridge, Transition.TRANSITION_CONFIGURE)]

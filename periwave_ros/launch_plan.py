@@ -188,6 +188,12 @@ def virtual_bus_command(plan_: Plan, executable_dir: str, link_path: str,
     return command
 
 
-def device_path_printed(text: str) -> bool:
-    """Tell whether the bus's stdout ``text`` holds the line with its device path."""
-    return any(line.strip().startswith('/dev/') for line in text.splitlines())
+def device_path_printed(text: str, link_path: str) -> bool:
+    """
+    Tell whether the bus's stdout ``text`` holds the line with its device path.
+
+    With ``--link`` both buses print the link's path (their ``device_path``), once they serve;
+    a /dev/pts path is taken too (a bus started without the link).
+    """
+    return any(line.strip() == link_path or line.strip().startswith('/dev/')
+               for line in text.splitlines())

@@ -213,9 +213,28 @@ def test_the_bus_parsers_take_the_command():
 
 
 def test_device_path_line_is_recognised():
-    assert launch_plan.device_path_printed('/dev/pts/7\n')
-    assert launch_plan.device_path_printed('virtual_servos: starting\n/dev/pts/7\n')
-    assert not launch_plan.device_path_printed('virtual_servos: 8 axes on /dev/pts/7\n')
+    assert launch_plan.device_path_printed('/tmp/x/virtual_u2d2\n', '/tmp/x/virtual_u2d2')
+    assert launch_plan.device_path_printed('/dev/pts/7\n', '/tmp/x/virtual_u2d2')
+    assert not launch_plan.device_path_printed('virtual_servos: 8 axes on /dev/pts/7 (linked '
+                                               'at /tmp/x/virtual_u2d2)\n', '/tmp/x/virtual_u2d2')
+
+
+def test_the_virtual_bus_prints_what_the_launch_file_waits_for(tmp_path):
+    # the launch file's own command (the executable as a module here: not installed), for real
+    plan = launch_plan.plan({}, ROOT)
+    link = str(tmp_path / 'virtual_u2d2')
+    command = launch_plan.virtual_bus_command(plan, '/lib', link, os.getpid())
+    process = subprocess.Popen([sys.executable, '-m', 'periwave_ros.virtual_servos']
+                               + command[1:], stdout=subprocess.PIPE, text=True,
+                               env=subprocess_env())
+    try:
+        first = process.stdout.readline()
+        assert launch_plan.device_path_printed(first, link), first
+        assert os.path.islink(link)  # made before the line: the bridge may open it now
+    finally:
+        process.terminate()
+        process.wait(timeout=10.0)
+        process.stdout.close()
 
 
 # -------------------------------------------- what launch_ros asks of the bridge, for real
