@@ -90,15 +90,19 @@ def _stack(context):
         calibrate = ExecuteProcess(
             cmd=['ros2', 'service', 'call', plan.service(BRIDGE, 'capture_calibration'),
                  'std_srvs/srv/Trigger'], name='capture_calibration', output='screen')
-        answered = []
+        answer = []  # the stdout of `ros2 service call`, as it comes, then the verdict
 
         def on_calibration_output(event):
-            text = event.text.decode(errors='replace')
-            if answered or 'success=' not in text:
-                return None
-            answered.append(text)
-            if 'success=True' not in text:
-                return [LogInfo(msg=f'calibration refused ({text.strip()}): torque stays off')]
+            if answer[-1:] == [None]:
+                return None  # answered already
+            answer.append(event.text.decode(errors='replace'))
+            success = launch_plan.calibration_answer(''.join(answer))
+            if success is None:
+                return None  # the response is not complete yet
+            text = ''.join(answer).strip()
+            answer.append(None)
+            if not success:
+                return [LogInfo(msg=f'calibration refused ({text}): torque stays off')]
             if plan.activate:
                 return [_transition(bridge, Transition.TRANSITION_ACTIVATE)]
             return [LogInfo(msg=torque_hint)]
@@ -118,13 +122,15 @@ def _stack(context):
                     f'torque off; ros2 lifecycle set {bridge_name} configure to try again')])))
     actions.append(bridge)
     if bus is not None:
-        said = []
+        printed = []  # the bus's stdout as it comes, then True once it serves
 
         def on_bus_output(event):
-            text = event.text.decode(errors='replace')
-            if said or not launch_plan.device_path_printed(text, link):
+            if printed[-1:] == [True]:
                 return None
-            said.append(True)  # serving now: the bridge may open the link
+            printed.append(event.text.decode(errors='replace'))
+            if not launch_plan.device_path_printed(''.join(printed), link):
+                return None
+            printed.append(True)  # serving now: the bridge may open the link
             return [_transition(bridge, Transition.TRANSITION_CONFIGURE)]
         actions.append(RegisterEventHandler(OnProcessIO(target_action=bus,
                                                         on_stdout=on_bus_output)))

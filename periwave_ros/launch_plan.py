@@ -106,11 +106,13 @@ def torque_policy(files: Sequence[str], namespace: str = '') -> Optional[str]:
     """
     Return the ``torque_policy`` the bridge gets from ``files`` (the last file that sets it).
 
-    A file sets it under the node's name (``dynamixel_bridge``, ``/dynamixel_bridge``, the
-    namespaced ``/ns/dynamixel_bridge``) or under the wildcard ``/**``, as rcl reads them; a
-    node-name entry wins over the wildcard in the same file. None if no file sets it.
+    A file sets it under the node's fully qualified name (``/dynamixel_bridge``, or
+    ``/ns/dynamixel_bridge`` in a namespace; the leading slash may be left out) or under the
+    wildcards ``/**`` and ``/ns/**``, as rcl matches them; a node-name entry wins over a
+    wildcard in the same file. None if no file sets it.
     """
-    names = {BRIDGE, '/' + BRIDGE, f'{namespace}/{BRIDGE}', (namespace or '/') + '**', '/**'}
+    node = f'{namespace}/{BRIDGE}'
+    names = {node, node.lstrip('/'), '/**', f'{namespace}/**'}
     found = None
     for path in files:
         with open(path, encoding='utf-8') as handle:
@@ -186,6 +188,19 @@ def virtual_bus_command(plan_: Plan, executable_dir: str, link_path: str,
         if plan_.namespace:
             command += ['-r', f'__ns:={plan_.namespace}']
     return command
+
+
+def calibration_answer(text: str) -> Optional[bool]:
+    """
+    Read the answer of ``ros2 service call .../capture_calibration`` from its stdout ``text``.
+
+    It prints the response as rclpy's repr, ``std_srvs.srv.Trigger_Response(success=True,
+    message='...')``; None until that line is complete, then whether it succeeded.
+    """
+    start = text.find('Trigger_Response(')
+    if start < 0 or not text[start:].rstrip().endswith(')'):
+        return None
+    return text[start:].startswith('Trigger_Response(success=True')
 
 
 def device_path_printed(text: str, link_path: str) -> bool:

@@ -167,6 +167,13 @@ def _lab_file(tmp_path, content):
     ('/dev/ttyUSB0', {'/other/dynamixel_bridge': {'ros__parameters': {
         'torque_policy': 'on_start'}}}, 'lab', '', False),  # another node's entry
     ('/dev/ttyUSB0', {'dynamixel_bridge': {'ros__parameters': {'torque_policy': 'on_start'}}},
+     'lab', '', False),  # /dynamixel_bridge, not /lab/dynamixel_bridge (as rcl reads it)
+    ('/dev/ttyUSB0', {'/lab/**': {'ros__parameters': {'torque_policy': 'on_start'}}},
+     'lab', '', True),
+    ('/dev/ttyUSB0', {'/**': {'ros__parameters': {'torque_policy': 'on_start'}},
+                      '/dynamixel_bridge': {'ros__parameters': {'torque_policy': 'manual'}}},
+     '', '', False),  # the node's own entry wins over the wildcard
+    ('/dev/ttyUSB0', {'dynamixel_bridge': {'ros__parameters': {'torque_policy': 'on_start'}}},
      '', 'manual', False),  # the argument wins
 ])
 def test_the_bridge_goes_active_when_torque_policy_says_so(tmp_path, port, lab, namespace,
@@ -261,8 +268,12 @@ def test_the_bridge_answers_what_the_launch_file_relies_on(rclpy_context, tmp_pa
             ('unconfigured', 'configuring'), ('configuring', 'inactive')]
         reply = harness.call(Trigger, '/dynamixel_bridge/capture_calibration',
                              Trigger.Request())
-        # `ros2 service call` prints the response's repr: the launch file reads success=True
-        assert 'success=True' in repr(reply), repr(reply)
+        # `ros2 service call` prints the response's repr; the launch file reads it
+        printed = f'requester: making request: {Trigger.Request()!r}\n\nresponse:\n{reply!r}\n'
+        assert launch_plan.calibration_answer(printed) is True, printed
+        assert launch_plan.calibration_answer(printed[:-12]) is None  # not complete yet
+        refused = Trigger.Response(success=False, message='refused while running')
+        assert launch_plan.calibration_answer(f'response:\n{refused!r}\n') is False
         assert os.path.isfile(tmp_path / 'calibration.yaml')
         change(Transition.TRANSITION_ACTIVATE)
         state = harness.call(GetState, '/dynamixel_bridge/get_state', GetState.Request())
