@@ -167,19 +167,21 @@ def plan(values: Dict[str, str], share_dir: str) -> Plan:
 
 
 def virtual_bus_command(plan_: Plan, executable_dir: str, link_path: str,
-                        parent_pid: int) -> List[str]:
+                        parent_pid: Optional[int] = None) -> List[str]:
     """
     Return the command of the virtual bus (``world`` none) or of the twin.
 
-    Both print the pseudo-terminal's path on stdout once they serve it, and make
+    Both print the pseudo terminal's path on stdout once they serve it, and make
     ``link_path`` a symlink to it first: the bridge's ``port`` is that fixed path, so the
     launch file knows it before the bus runs. They pace the bytes at the baud rate (as
-    bringup's bus does) and end with the launch (``--parent-pid``).
+    bringup's bus does) and end with ``parent_pid`` (``--parent-pid``; None: left out, for
+    :mod:`periwave_ros.launch_shield` to add its own).
     """
     name = 'virtual_servos' if plan_.world == 'none' else 'twin'
     command = [os.path.join(executable_dir, name), '--ids', '1-8', '--baud',
-               str(plan_.baud_rate), '--pace', '--link', link_path,
-               '--parent-pid', str(parent_pid)]
+               str(plan_.baud_rate), '--pace', '--link', link_path]
+    if parent_pid is not None:
+        command += ['--parent-pid', str(parent_pid)]
     if name == 'twin':
         command += ['--ros-args']
         if plan_.params_file:  # first: the world argument below wins over the lab's file

@@ -17,12 +17,14 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 
 from conftest import _claim_domain_id
 from harness import Harness, subprocess_env, wait_for
 from lifecycle_msgs.msg import Transition, TransitionEvent
 from lifecycle_msgs.srv import ChangeState, GetState
-from periwave_ros import launch_plan
+from periwave_ros import launch_plan, launch_shield
+from periwave_ros.core.dxl_bus import DxlBus
 from periwave_ros.core.twin.model import TERRAINS
 from periwave_ros.core.virtual_bus import VirtualBus
 from periwave_ros.dynamixel_bridge import DynamixelBridgeNode
@@ -108,7 +110,7 @@ def test_launch_executables_exist_in_setup_py():
     assert {'gait_generator', 'cable_kinematics', 'robot_markers'} <= named
     for world in launch_plan.WORLDS:
         plan = launch_plan.plan({'world': world}, ROOT)
-        named.add(os.path.basename(launch_plan.virtual_bus_command(plan, '/x', '/l', 1)[0]))
+        named.add(os.path.basename(launch_plan.virtual_bus_command(plan, '/x', '/l')[0]))
     missing = named - set(executables)
     assert not missing, f'the launch file starts executables setup.py lacks: {missing}'
 
@@ -197,26 +199,33 @@ def test_parameter_files_load_shipped_then_lab(tmp_path):
         '/a/b/dynamixel_bridge/capture_calibration')
 
 
-@pytest.mark.parametrize('world, expected', [
-    ('none', ['/lib/virtual_servos', '--ids', '1-8', '--baud', '57600', '--pace', '--link',
-              '/tmp/l', '--parent-pid', '42']),
-    ('step', ['/lib/twin', '--ids', '1-8', '--baud', '57600', '--pace', '--link', '/tmp/l',
-              '--parent-pid', '42', '--ros-args', '-p', 'world:=step', '-r', '__ns:=/lab']),
+@pytest.mark.parametrize('world, parent, expected', [
+    ('none', None, ['/lib/virtual_servos', '--ids', '1-8', '--baud', '57600', '--pace',
+                    '--link', '/tmp/l']),
+    ('none', 42, ['/lib/virtual_servos', '--ids', '1-8', '--baud', '57600', '--pace',
+                  '--link', '/tmp/l', '--parent-pid', '42']),
+    ('step', None, ['/lib/twin', '--ids', '1-8', '--baud', '57600', '--pace', '--link',
+                    '/tmp/l', '--ros-args', '-p', 'world:=step', '-r', '__ns:=/lab']),
 ])
-def test_virtual_bus_command(world, expected):
+def test_virtual_bus_command(world, parent, expected):
     plan = launch_plan.plan({'world': world, 'baud_rate': '57600', 'namespace': 'lab'}, ROOT)
-    assert launch_plan.virtual_bus_command(plan, '/lib', '/tmp/l', 42) == expected
+    assert launch_plan.virtual_bus_command(plan, '/lib', '/tmp/l', parent) == expected
 
 
 def test_the_bus_parsers_take_the_command():
-    # the options the launch file passes are the virtual bus's and the twin's own
+    # the options the launch file passes (and the shield adds) are the buses' own
     from periwave_ros import twin, virtual_servos
     plan = launch_plan.plan({}, ROOT)
-    command = launch_plan.virtual_bus_command(plan, '/lib', '/tmp/l', 42)
+    command = launch_shield.bus_command(
+        launch_plan.virtual_bus_command(plan, '/lib', '/tmp/l'), 42)
     args = virtual_servos.build_parser().parse_args(command[1:])
     assert (args.link, args.baud, args.pace, args.parent_pid) == ('/tmp/l', 1000000, True, 42)
     args = twin.build_parser().parse_args(command[1:])
     assert (args.link, args.baud, args.pace, args.parent_pid) == ('/tmp/l', 1000000, True, 42)
+    # the twin reads its own options before --ros-args
+    assert launch_shield.bus_command(['/lib/twin', '--pace', '--ros-args', '-p', 'w:=step'],
+                                     7) == ['/lib/twin', '--pace', '--parent-pid', '7',
+                                            '--ros-args', '-p', 'w:=step']
 
 
 def test_device_path_line_is_recognised():
@@ -226,22 +235,62 @@ def test_device_path_line_is_recognised():
                                                'at /tmp/x/virtual_u2d2)\n', '/tmp/x/virtual_u2d2')
 
 
-def test_the_virtual_bus_prints_what_the_launch_file_waits_for(tmp_path):
-    # the launch file's own command (the executable as a module here: not installed), for real
+def _bus_pings(link: str) -> list:
+    bus = DxlBus(link, 1_000_000, timeout_margin=0.05, retries=2)
+    bus.open_port()
+    try:
+        return sorted(bus.broadcast_ping())
+    finally:
+        bus.close(torque_off=False)
+
+
+def test_the_shielded_bus_serves_until_the_bridge_has_ended(tmp_path):
+    # the launch file's own command, through the shield, for real (the bus executable as a
+    # module: it is not installed here). A stand-in bridge process: launch's Ctrl-C reaches
+    # the shield at once, the bus must serve on until the bridge has ended
     plan = launch_plan.plan({}, ROOT)
     link = str(tmp_path / 'virtual_u2d2')
-    command = launch_plan.virtual_bus_command(plan, '/lib', link, os.getpid())
-    process = subprocess.Popen([sys.executable, '-m', 'periwave_ros.virtual_servos']
-                               + command[1:], stdout=subprocess.PIPE, text=True,
-                               env=subprocess_env())
+    command = launch_plan.virtual_bus_command(plan, '/lib', link)
+    bridge = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'])
+    shield = subprocess.Popen(
+        [sys.executable, '-m', 'periwave_ros.launch_shield', str(bridge.pid),
+         sys.executable, '-m', 'periwave_ros.virtual_servos'] + command[1:],
+        stdout=subprocess.PIPE, text=True, env=subprocess_env())
     try:
-        first = process.stdout.readline()
+        first = shield.stdout.readline()  # relayed from the bus
         assert launch_plan.device_path_printed(first, link), first
         assert os.path.islink(link)  # made before the line: the bridge may open it now
+        shield.send_signal(signal.SIGINT)  # launch's Ctrl-C
+        time.sleep(0.5)
+        assert shield.poll() is None
+        assert _bus_pings(link) == list(range(1, 9))  # still serving: torque off can go out
+        bridge.terminate()
+        bridge.wait(timeout=10.0)
+        assert shield.wait(timeout=10.0) == 0
+        assert not os.path.lexists(link)  # the bus closed cleanly
     finally:
-        process.terminate()
-        process.wait(timeout=10.0)
-        process.stdout.close()
+        for process in (shield, bridge):
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+        shield.stdout.close()
+
+
+def test_the_shield_stops_the_bus_if_the_bridge_never_ends(tmp_path, monkeypatch):
+    from periwave_ros.virtual_servos import SignalStop
+    monkeypatch.setattr(launch_shield, 'BRIDGE_STOP_S', 0.5)
+    stop = SignalStop()
+    stop.raise_stop()  # as if Ctrl-C came at once
+    bridge = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'])
+    try:
+        started = time.monotonic()
+        status = launch_shield.run(bridge.pid, [sys.executable, '-c', 'import time, sys; '
+                                                'time.sleep(30)'], stop=stop)
+        assert time.monotonic() - started < 8.0
+        assert status != 0  # terminated
+    finally:
+        bridge.kill()
+        bridge.wait()
 
 
 # -------------------------------------------- what launch_ros asks of the bridge, for real
