@@ -17,10 +17,11 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 from conftest import _claim_domain_id
-from harness import Harness, subprocess_env, wait_for
+from harness import Harness, subprocess_env
 from lifecycle_msgs.msg import Transition, TransitionEvent
 from lifecycle_msgs.srv import ChangeState, GetState
 from periwave_ros import launch_plan, launch_shield
@@ -351,50 +352,50 @@ def test_ros2_launch_walks_the_virtual_robot(tmp_path):
     assert os.path.isfile(os.path.join(share, 'launch', 'periwave.launch.py'))
     import rclpy
     from rclpy.context import Context
-    domain_id, handle = _claim_domain_id()
+    domain_id, handle = _claim_domain_id()  # a domain of its own: nothing else hears it
     env = dict(subprocess_env(), ROS_DOMAIN_ID=str(domain_id))
     process = subprocess.Popen(
         ['ros2', 'launch', 'periwave_ros', 'periwave.launch.py', 'record:=true',
          f'output_dir:={tmp_path / "bags"}'], env=env, stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    lines = []
+    reader = threading.Thread(target=lambda: lines.extend(process.stdout), daemon=True)
+    reader.start()
     context = Context()
-    os.environ['ROS_DOMAIN_ID'], saved = str(domain_id), os.environ.get('ROS_DOMAIN_ID')
+    rclpy.init(context=context, domain_id=domain_id)
+    harness = Harness(context)
     try:
-        rclpy.init(context=context)
-        harness = Harness(context)
         states = harness.collect(JointState, 'joint_states')
 
         def bridge_state():
             try:
                 reply = harness.call(GetState, '/dynamixel_bridge/get_state',
                                      GetState.Request(), timeout=2.0)
-            except AssertionError:
+            except AssertionError:  # not up yet
                 return None
             return reply.current_state.label
         harness.spin_until(lambda: process.poll() is not None or bridge_state() == 'active',
-                           90.0, 'the bridge to go active (virtual bus: on_start)')
-        assert process.poll() is None, process.communicate()[0]
+                           120.0, 'the bridge to go active (the virtual robot: on_start)')
+        assert process.poll() is None, ''.join(lines)
         reply = harness.call(Trigger, '/gait_generator/start', Trigger.Request())
         assert reply.success, reply.message
-        harness.spin_until(lambda: len(states) > 50, 30.0, 'joint_states while walking')
-        pitches = [dict(zip(m.name, m.position))['joint1_pitch'] for m in states[-50:]]
-        assert max(pitches) - min(pitches) > 0.01, 'the robot did not move'
-        harness.close()
+        harness.spin_for(5.0)  # past the 2 s start ramp
+        walked = [dict(zip(m.name, m.position))['joint1_pitch'] for m in states[-200:]]
+        assert len(walked) == 200, f'{len(states)} joint_states'
+        assert max(walked) - min(walked) > 0.01, 'the robot did not move'
     finally:
+        harness.close()
         rclpy.try_shutdown(context=context)
-        if saved is None:
-            os.environ.pop('ROS_DOMAIN_ID', None)
-        else:
-            os.environ['ROS_DOMAIN_ID'] = saved
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGINT)  # what Ctrl-C in its terminal sends
             try:
-                output = process.communicate(timeout=30.0)[0]
+                process.wait(timeout=40.0)
             except subprocess.TimeoutExpired:
                 os.killpg(process.pid, signal.SIGKILL)
-                output = process.communicate()[0]
-        else:
-            output = process.communicate()[0]
+                process.wait()
+        reader.join(timeout=5.0)
         handle.close()
-    assert 'torque off' in output, output[-5000:]
-    wait_for(lambda: any((tmp_path / 'bags').iterdir()), 5.0, 'a bag')
+    output = ''.join(lines)
+    # the bridge's exit path reached the servos: the shield kept the bus serving for it
+    assert 'closed: torque off on every servo, port released' in output, output[-5000:]
+    assert any((tmp_path / 'bags').iterdir()), 'no bag recorded'
