@@ -93,7 +93,9 @@ class FoxgloveLiveNode(Node):
             self._server = foxglove.start_server(
                 name='periwave_ros', host=host, port=port, context=self._fox_context,
                 server_listener=_Listener(self))
-        except Exception as error:  # the SDK's own (RuntimeError today) names the cause
+        except Exception as error:  # the SDK's own (FoxgloveError today) names the cause
+            for channel in self._channels:
+                channel.close()
             super().destroy_node()
             raise FoxgloveLiveError(f'cannot serve the Foxglove live view on {host}:{port}: '
                                     f'{error}') from None
