@@ -1,8 +1,8 @@
 """
 The package installs what it imports: setup.py, requirements.txt and package.xml agree.
 
-Every third-party top-level import in periwave_ros/ (an ast walk, lazy imports inside
-functions included) is either a ROS package that package.xml depends on, or a Python
+Every third-party top-level import in periwave_ros/ and launch/ (an ast walk, lazy imports
+inside functions included) is either a ROS package that package.xml depends on, or a Python
 distribution that setup.py's ``install_requires`` declares; each of those is pinned in
 requirements.txt and is in package.xml (a rosdep key, or named in its pip-only comment).
 """
@@ -131,7 +131,11 @@ def test_every_third_party_import_is_declared():
     depends, _ = package_xml()
     names = declared()
     problems = []
-    for module, files in sorted(third_party_imports(os.path.join(ROOT, 'periwave_ros')).items()):
+    found = third_party_imports(os.path.join(ROOT, 'periwave_ros'))
+    for module, files in third_party_imports(os.path.join(ROOT, 'launch')).items():
+        found.setdefault(module, []).extend(files)  # the launch files are installed too
+    assert {'launch', 'launch_ros', 'rclpy'} <= set(found)  # the walk sees both trees
+    for module, files in sorted(found.items()):
         where = ', '.join(sorted(set(files))[:3])
         if module in ROS_PACKAGES:
             if module not in depends:
