@@ -8,6 +8,7 @@ requirements.txt and is in package.xml (a rosdep key, or named in its pip-only c
 """
 
 import ast
+import functools
 import importlib.metadata
 import os
 import re
@@ -149,10 +150,15 @@ def test_every_third_party_import_is_declared():
     assert not problems, '\n'.join(problems)
 
 
+@functools.lru_cache(maxsize=1)
+def _installed():
+    return importlib.metadata.packages_distributions()  # reads every installed RECORD: once
+
+
 @pytest.mark.parametrize('module', sorted(IMPORT_DISTRIBUTIONS))
 def test_the_import_table_names_the_distribution_that_provides_it(module):
     # the table checked against the installed packages' own metadata (RECORD files)
-    provided = importlib.metadata.packages_distributions().get(module)
+    provided = _installed().get(module)
     if provided is None:
         pytest.skip(f'{module} is not installed here')
     assert canonical(IMPORT_DISTRIBUTIONS[module]) in {canonical(d) for d in provided}
