@@ -19,7 +19,9 @@ it into a ``RuntimeError``. Here the context stays valid until ``close()`` and
 """
 
 import os
+import re
 import signal
+import sys
 import threading
 import time
 from typing import Callable, Dict, List, Optional, Sequence, Tuple, Type
@@ -29,12 +31,16 @@ import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.logging import LoggingSeverity
 from rclpy.signals import SignalHandlerOptions
 
 # a refused start-up parameter: the node cannot start as configured
 STARTUP_ERRORS = (ParamError, InvalidParameterValueException, InvalidParameterTypeException)
 # what rclpy raises from a callback or a wait once its context was shut down under it
 SHUTDOWN_ERRORS = (ExternalShutdownException, _rclpy.RCLError)
+
+#: Exit status of an executable whose ``--ros-args`` rcl refuses (as for any bad argument).
+EXIT_BAD_ROS_ARGS = 2
 
 ErrorRule = Tuple[Tuple[Type[BaseException], ...], int, Callable[[BaseException], str]]
 
@@ -224,10 +230,67 @@ class ServiceCalls:
         return answered.result()
 
 
+class RosArgumentError(ValueError):
+    """rcl refused the ``--ros-args`` of a command line; the text says which and how to fix."""
+
+
+# rcl's text ends in where it failed in its own sources: not for the user
+_RCL_SOURCE = re.compile(r'(, at /\S+:\d+)+\s*$')
+_EMPTY_RULE = re.compile(r"'(?:-p|--param) ([^:=\s]+):='")
+
+
+def describe_ros_argument_error(error: BaseException) -> str:
+    """
+    Return the one line a user sees for ``--ros-args`` that rcl refuses.
+
+    rcl's own text, without its source locations, and for an empty value (``-p name:=``,
+    which is what bash makes of ``-p name:=''``) how to give an empty string: rcl reads the
+    value as YAML, so ``-p name:='""'`` is the empty string.
+    """
+    text = str(error).strip()
+    if isinstance(error, _rclpy.UnknownROSArgsError):
+        text = f'unknown --ros-args {text}'
+    text = text.replace('failed to initialize rcl: ', '')
+    text = _RCL_SOURCE.sub('', text).replace('. Error: error not set', '')
+    empty = _EMPTY_RULE.search(text)
+    if empty:
+        name = empty.group(1)
+        text += (f' (the value of {name} is empty: rcl refuses that; for an empty string '
+                 f"type -p {name}:=\'\"\"\' in bash, i.e. the value \"\" as rcl receives it)")
+    return f'bad --ros-args: {text}'
+
+
+def init_ros(args=None, *, context=None, signal_handler_options=None) -> None:
+    """
+    ``rclpy.init`` that raises :class:`RosArgumentError` (one line) for refused ``--ros-args``.
+
+    rcl logs its own "Failed to parse global arguments" as well: that line is held back
+    during the call (the error says more), and the ``rcl`` logger is left as it was.
+    """
+    argv = [str(a) for a in (args or [])]
+    quiet = not any('rcl:=' in a or a == 'rcl' for a in argv)  # --log-level rcl:=... kept
+    if quiet:
+        rclpy.logging.set_logger_level('rcl', LoggingSeverity.FATAL)
+    try:
+        rclpy.init(args=args, context=context, signal_handler_options=signal_handler_options)
+    except (_rclpy.RCLError, _rclpy.UnknownROSArgsError) as error:
+        raise RosArgumentError(describe_ros_argument_error(error)) from None
+    finally:
+        if quiet:
+            rclpy.logging.set_logger_level('rcl', LoggingSeverity.UNSET)
+
+
 def ros_arguments(argv: Optional[Sequence[str]]) -> List[str]:
     """Return ``argv`` from its first ``--ros-args`` on, for a child process (empty if none)."""
     argv = list(argv or [])
     return argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
+
+
+def _executable_name(name: str) -> str:
+    """Return ``name``, or for the default one the executable's (``dynamixel_bridge``)."""
+    if name != 'periwave_ros' or not sys.argv or not sys.argv[0]:
+        return name
+    return os.path.splitext(os.path.basename(sys.argv[0]))[0] or name
 
 
 def run_node(node_factory, args=None, *, name: str = 'periwave_ros',
@@ -243,13 +306,18 @@ def run_node(node_factory, args=None, *, name: str = 'periwave_ros',
     further types that mean "cannot start as configured" (a missing servo, a busy port):
     status 2 as well. ``name`` names the logger used before the node exists. On the way out
     the node's ``close()`` runs (if it has one); one that returns False (the bridge: torque
-    off not confirmed by every servo) makes a status 0 into 1.
+    off not confirmed by every servo) makes a status 0 into 1. ``--ros-args`` that rcl
+    refuses end it before any node with one line (:func:`init_ros`) and status 2.
     """
     rules = list(errors) + [(STARTUP_ERRORS + tuple(startup_errors), 2, str)]
     handled = tuple(t for types, _, _ in rules for t in types)
     with StopSignals() as stop:
-        rclpy.init(args=args, signal_handler_options=(
-            SignalHandlerOptions.NO if stop.active else None))
+        try:
+            init_ros(args, signal_handler_options=(
+                SignalHandlerOptions.NO if stop.active else None))
+        except RosArgumentError as error:
+            print(f'{_executable_name(name)}: {error}', file=sys.stderr, flush=True)
+            return EXIT_BAD_ROS_ARGS
         logger = rclpy.logging.get_logger(name)
         node = None
         status = 0
