@@ -8,11 +8,14 @@ servo_setup: commission new 2XL430-W250 units for the bridge (no ROS needed).
 ``scan`` lists what answers at every standard baud rate and names duplicate IDs; ``assign``
 commissions the one unit plugged in as module m (IDs 2m-1 and 2m, the bus baud rate, return
 delay 0, extended position mode, the lab's limits) and updates the bridge's parameter file;
-``check`` compares the whole bus with that file, one line per problem. Exit status: 0 fine,
-1 problems found (or commissioning refused), 2 bad arguments or no port.
+``check`` compares the whole bus with that file, one line per problem. Every value is checked
+before the first write. Exit status: 0 fine, 1 problems found (nothing answered a scan, or
+commissioning refused or failed part way: the error says what was written), 2 bad arguments,
+a missing parameter file or no port.
 """
 
 import argparse
+import os
 import sys
 from typing import List, Optional
 
@@ -38,11 +41,28 @@ def parse_id_list(text: str) -> List[int]:
     return ids
 
 
+#: The option that sets each LabSettings field, and how it is shown (value as typed).
+_OPTIONS = {'velocity_limit': ('--velocity-limit', lambda a: f'{a.velocity_limit}'),
+            'temperature_limit': ('--temperature-limit', lambda a: f'{a.temperature_limit}'),
+            'max_voltage_limit': ('--max-voltage', lambda a: f'{a.max_voltage:g} V'),
+            'min_voltage_limit': ('--min-voltage', lambda a: f'{a.min_voltage:g} V'),
+            'baud_rate': ('--baud', lambda a: f'{a.baud}')}
+
+
 def _settings(args: argparse.Namespace) -> cm.LabSettings:
-    return cm.LabSettings(baud_rate=args.baud, velocity_limit=args.velocity_limit,
-                          temperature_limit=args.temperature_limit,
-                          max_voltage_limit=int(round(args.max_voltage / ct.VOLTAGE_UNIT_V)),
-                          min_voltage_limit=int(round(args.min_voltage / ct.VOLTAGE_UNIT_V)))
+    """Return the lab settings of the command line; ValueError names every refused option."""
+    settings = cm.LabSettings(
+        baud_rate=args.baud, velocity_limit=args.velocity_limit,
+        temperature_limit=args.temperature_limit,
+        max_voltage_limit=int(round(args.max_voltage / ct.VOLTAGE_UNIT_V)),
+        min_voltage_limit=int(round(args.min_voltage / ct.VOLTAGE_UNIT_V)))
+    refused = []
+    for name, why in settings.problems():
+        option, shown = _OPTIONS.get(name, (name, lambda a: ''))
+        refused.append(f'{option} {shown(args)}: {why}')
+    if refused:
+        raise ValueError('; '.join(refused) + ' (nothing was written)')
+    return settings
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -100,7 +120,11 @@ def main(argv: Optional[List[str]] = None) -> int:
             probe = parse_id_list(args.probe_ids)
             result = cm.scan(args.port, bauds, probe, progress=_say)
             print(result.table())
-            return 1 if result.collisions else 0
+            return 1 if result.collisions or result.found_nothing else 0
+        if args.command == 'check' and args.params and not os.path.isfile(args.params):
+            print(f'servo_setup: --params {args.params}: no such file (assign --params writes '
+                  'it)', file=sys.stderr)
+            return 2
         params = cm.load_bridge_params(args.params) if args.params else {}
         if args.baud is None:
             args.baud = int(params.get('baud_rate', cm.LabSettings().baud_rate))

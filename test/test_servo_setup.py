@@ -214,3 +214,67 @@ def test_a_lost_status_of_the_id_or_baud_write_is_settled_by_the_read_back(addre
         assert [w.item.name for w in result.writes if w.item.address == address]
         assert [axis.dxl_id for axis in bus.unit_axes(1)] == [3, 4]
         assert first.register(ct.BAUD_RATE) == ct.baud_code(1_000_000)
+
+
+# -- refused values, a failure part way, a scan at the wrong rate, a missing file (20.6) -----
+
+@pytest.mark.parametrize('options, said', [
+    (['--temperature-limit', '500'],
+     "--temperature-limit 500: TEMPERATURE_LIMIT 500 [degC] is outside the servo's range 0..100"),
+    (['--velocity-limit', '-5'],
+     "--velocity-limit -5: VELOCITY_LIMIT -5 [0.229 rpm] is outside the servo's range 0..1023"),
+    (['--min-voltage', '12', '--max-voltage', '10'],
+     '--min-voltage 12 V: MIN_VOLTAGE_LIMIT 120 is above MAX_VOLTAGE_LIMIT 100 [0.1 V]'),
+    (['--max-voltage', '20'], '--max-voltage 20 V: MAX_VOLTAGE_LIMIT 200 [0.1 V] is outside'),
+])
+def test_assign_checks_every_value_before_the_first_write(factory, options, said):
+    factory.connect_units([1])
+    writes = []
+    factory.add_write_listener(lambda wall, dxl_id, address, data: writes.append(address))
+    result = run_setup('assign', '--port', factory.device_path, '--module', '1', *options)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert said in result.stderr and 'nothing was written' in result.stderr, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert writes == []
+    assert [axis.register(ct.OPERATING_MODE) for axis in factory.unit_axes(1)] == [3, 3]
+
+
+def test_a_write_failing_part_way_says_what_was_written(factory):
+    """ID 1's TEMPERATURE_LIMIT write gets no readable status: the rest is named, not lost."""
+    factory.connect_units([1])
+    first = factory.unit_axes(1)[0]
+
+    def garble(wall, dxl_id, address, data):
+        if dxl_id == 1 and address == ct.TEMPERATURE_LIMIT.address:
+            first.crc_corruptions = 10 ** 6  # every status from now on fails its CRC
+
+    factory.add_write_listener(garble)
+    result = run_setup('assign', '--port', factory.device_path, '--module', '2',
+                       '--temperature-limit', '70')
+    assert result.returncode == 1, result.stdout + result.stderr
+    error = result.stderr.strip().splitlines()[-1]
+    written, _, rest = error.partition('; failed: ')
+    assert 'written (each read back) before it: ID 1: OPERATING_MODE 3 -> 4, ' \
+        'ID 1: RETURN_DELAY_TIME 250 -> 0' in written, error
+    assert rest.startswith('ID 1: TEMPERATURE_LIMIT 72 -> 70; not written: '
+                           'ID 2: OPERATING_MODE 3 -> 4, '), error
+    assert 'ID 1: ID 1 -> 3' in rest and 'run assign again' in rest, error
+    assert first.register(ct.OPERATING_MODE) == 4 and first.dxl_id == 1
+
+
+def test_a_scan_at_the_wrong_rate_names_the_rates_and_suggests_all():
+    with VirtualBus(range(1, 3), reboot_time=0.05) as bus:   # a 1 Mbit/s bus
+        result = run_setup('scan', '--port', bus.device_path, '--baud', '57600')
+    assert result.returncode == 1, result.stdout + result.stderr
+    last = result.stdout.strip().splitlines()[-1]
+    assert last.startswith('nothing answered at 57600 bit/s; the other rates (9600, 115200, '
+                           '1000000'), last
+    assert last.endswith('scan them all (scan without --baud)'), last
+
+
+def test_check_with_a_missing_parameter_file_says_so(tmp_path):
+    missing = tmp_path / 'lab_bridge.yaml'
+    result = run_setup('check', '--params', str(missing))
+    assert result.returncode == 2
+    assert result.stderr.strip() == (f'servo_setup: --params {missing}: no such file '
+                                     '(assign --params writes it)')

@@ -63,6 +63,40 @@ class LabSettings:
             ct.MIN_VOLTAGE_LIMIT: self.min_voltage_limit,
         }
 
+    def problems(self) -> List[Tuple[str, str]]:
+        """
+        Return ``(field, why)`` for every value the servo would refuse ([] if none).
+
+        Checked before anything is written: each register against the 2XL430's range
+        (control table), MIN_VOLTAGE_LIMIT not above MAX_VOLTAGE_LIMIT, and the baud rate.
+        """
+        found = []
+        fields = {ct.OPERATING_MODE: 'operating_mode', ct.RETURN_DELAY_TIME: 'return_delay_time',
+                  ct.VELOCITY_LIMIT: 'velocity_limit', ct.TEMPERATURE_LIMIT: 'temperature_limit',
+                  ct.MAX_VOLTAGE_LIMIT: 'max_voltage_limit',
+                  ct.MIN_VOLTAGE_LIMIT: 'min_voltage_limit'}
+        for item, value in self.registers().items():
+            low, high = item.minimum, item.maximum
+            unit = f' [{item.unit}]' if item.unit else ''
+            if (low is not None and value < low) or (high is not None and value > high):
+                found.append((fields[item], f'{item.name} {value}{unit} is outside the '
+                                            f"servo's range {low}..{high}"))
+        if self.min_voltage_limit > self.max_voltage_limit:
+            found.append(('min_voltage_limit',
+                          f'MIN_VOLTAGE_LIMIT {self.min_voltage_limit} is above '
+                          f'MAX_VOLTAGE_LIMIT {self.max_voltage_limit} '
+                          f'[{ct.MIN_VOLTAGE_LIMIT.unit}]'))
+        if self.baud_rate not in STANDARD_BAUDS:
+            found.append(('baud_rate', f'{self.baud_rate} bit/s is not a 2XL430 baud rate '
+                                       f'({", ".join(map(str, STANDARD_BAUDS))})'))
+        return found
+
+    def validate(self) -> None:
+        """Raise ValueError naming every refused value (see :meth:`problems`)."""
+        found = self.problems()
+        if found:
+            raise ValueError('; '.join(why for _, why in found) + ': nothing written')
+
 
 def module_ids(module: int) -> Tuple[int, int]:
     """Return the two IDs of module ``module`` (1-based): 2m-1 and 2m."""
@@ -113,6 +147,13 @@ class ScanResult:
     axes: List[Axis] = field(default_factory=list)
     collisions: List[Collision] = field(default_factory=list)
     skipped: List[str] = field(default_factory=list)
+    bauds: List[int] = field(default_factory=list)  # the rates scanned (opened)
+    requested: List[int] = field(default_factory=list)  # the rates asked for
+
+    @property
+    def found_nothing(self) -> bool:
+        """Return True when no axis answered at any rate scanned."""
+        return not self.axes and not self.collisions
 
     def table(self) -> str:
         """Return the text for people: one line per axis, then the collisions."""
@@ -132,8 +173,16 @@ class ScanResult:
                          'answers (replies collide); plug in one unit at a time')
         for text in self.skipped:
             lines.append(f'note: {text}')
-        if not self.axes and not self.collisions:
-            lines.append('nothing answered')
+        if self.found_nothing:
+            tried = ', '.join(str(b) for b in self.bauds) or 'none'
+            rest = [b for b in STANDARD_BAUDS if b not in self.requested]
+            if rest:
+                lines.append(f'nothing answered at {tried} bit/s; the other rates '
+                             f'({", ".join(map(str, rest))}) were not scanned: scan them all '
+                             '(scan without --baud)')
+            else:
+                lines.append(f'nothing answered at any rate ({tried} bit/s): check the '
+                             'power, the cable and the port')
         return '\n'.join(lines)
 
 
@@ -166,7 +215,8 @@ def scan(port: str, bauds: Iterable[int] = STANDARD_BAUDS,
     and 2) are also pinged one by one where the broadcast found nothing, which tells a
     duplicate ID (corrupt replies every time) from an absent one.
     """
-    result = ScanResult()
+    bauds = list(bauds)
+    result = ScanResult(requested=bauds)
     for baud in bauds:
         if progress is not None:
             progress(f'scanning at {baud} bit/s')
@@ -177,6 +227,7 @@ def scan(port: str, bauds: Iterable[int] = STANDARD_BAUDS,
                 raise
             result.skipped.append(f'{baud} bit/s not scanned: {error.detail or error}')
             continue
+        result.bauds.append(baud)
         try:
             found = bus.broadcast_ping()
             for dxl_id in sorted(found):
@@ -313,9 +364,44 @@ class AssignResult:
         return '\n'.join([f'{head}; {verb}:'] + [f'  {w}' for w in self.writes])
 
 
+def _apply(bus: DxlBus, ids: Tuple[int, int], writes: List[Write]) -> None:
+    """Turn torque off on both axes, then make ``writes``; a failure says what was written."""
+    done: List[str] = []
+    current = ''
+    try:
+        for dxl_id in ids:  # EEPROM only with torque off on both axes of the unit
+            if bus.read(dxl_id, ct.TORQUE_ENABLE):
+                current = f'ID {dxl_id}: TORQUE_ENABLE 1 -> 0'
+                _write_checked(bus, dxl_id, ct.TORQUE_ENABLE, 0)
+                done.append(current)
+        for write in writes:
+            current = str(write)
+            if write.item is ct.ID:
+                _write_checked(bus, write.dxl_id, ct.ID, write.new, read_id=write.new)
+            elif write.item is ct.BAUD_RATE:
+                _write_unanswered_ok(bus, write.dxl_id, ct.BAUD_RATE, write.new)
+            else:
+                _write_checked(bus, write.dxl_id, write.item, write.new)
+            done.append(current)
+    except (DxlError, CommissioningError) as error:
+        left = [str(w) for w in writes if str(w) not in done and str(w) != current]
+        raise CommissioningError(
+            f'{error}; written (each read back) before it: {", ".join(done) or "nothing"}; '
+            f'failed: {current}; not written: {", ".join(left) or "nothing"}. The unit is '
+            'partly commissioned: fix the cause and run assign again (only what differs '
+            'is written)') from error
+
+
 def assign(port: str, module: int, settings: LabSettings, *, dry_run: bool = False,
            progress: Optional[Callable[[str], None]] = None) -> AssignResult:
-    """Commission the one unit on the bus as module ``module``; see the module docstring."""
+    """
+    Commission the one unit on the bus as module ``module``; see the module docstring.
+
+    Every value is checked before the first write (ValueError, nothing written). A write
+    that fails part way raises CommissioningError saying what was written and what not.
+    """
+    settings.validate()
+    module_ids(module)
     baud, ids = find_unit(port, module, settings)
     if progress is not None:
         progress(f'found the unit as IDs {ids[0]} and {ids[1]} at {baud} bit/s')
@@ -324,16 +410,7 @@ def assign(port: str, module: int, settings: LabSettings, *, dry_run: bool = Fal
         writes = plan_assign(bus, ids, module, settings)
         if dry_run or not writes:
             return AssignResult(module, baud, ids, writes, dry_run)
-        for dxl_id in ids:  # EEPROM only with torque off on both axes of the unit
-            if bus.read(dxl_id, ct.TORQUE_ENABLE):
-                _write_checked(bus, dxl_id, ct.TORQUE_ENABLE, 0)
-        for write in writes:
-            if write.item is ct.ID:
-                _write_checked(bus, write.dxl_id, ct.ID, write.new, read_id=write.new)
-            elif write.item is ct.BAUD_RATE:
-                _write_unanswered_ok(bus, write.dxl_id, ct.BAUD_RATE, write.new)
-            else:
-                _write_checked(bus, write.dxl_id, write.item, write.new)
+        _apply(bus, ids, writes)
     finally:
         bus.close(torque_off=False)
     bus = open_bus(port, settings.baud_rate)  # read everything back where it now is
@@ -413,6 +490,7 @@ def check(params: Mapping[str, object], settings: Optional[LabSettings] = None,
     baud = int(params.get('baud_rate', 0))
     ids: Sequence[int] = list(params.get('motor_ids') or [])
     settings = settings or LabSettings(baud_rate=baud)
+    settings.validate()
     problems: List[str] = []
     if not ids:
         return ['the parameter file lists no motor_ids']
