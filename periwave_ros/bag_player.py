@@ -120,6 +120,10 @@ class BagPlayer(Node):
         if not p.bag:
             raise PlayerError('parameter bag is empty: give a bag directory or an .mcap file')
         self._reader = open_bag(p.bag)
+        if self._reader.empty:
+            raise PlayerError(f'nothing to play: {p.bag} is empty ('
+                              + ', '.join(f'{f.name} has 0 bytes' for f in self._reader.files)
+                              + ': nothing was ever written)')
         cut = self._reader.truncations
         if cut:
             # The recorder was killed (or is still writing): refuse rather than replay part of
@@ -132,6 +136,11 @@ class BagPlayer(Node):
         self._check_metadata(p.bag)
         if not self._reader.message_count:
             raise PlayerError(f'nothing to play: {p.bag} holds no messages')
+        duration_ns = self._reader.duration_ns
+        if int(round(p.start_offset * 1e9)) > duration_ns:
+            raise PlayerError(f'start_offset {p.start_offset:g} s is past the end of {p.bag}, '
+                              f'which lasts {duration_ns / 1e9:.3f} s (from its first message '
+                              'to its last): nothing would be played')
         infos = self._reader.topics()
         selected = self._select(infos, p)
         for topic in selected:

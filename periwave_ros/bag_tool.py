@@ -7,6 +7,8 @@
     bag_tool params <bag>            the parameter timeline
 
 A bag is a bag directory or a single .mcap file. Errors print one line to stderr and exit 2.
+``info`` checks metadata.yaml against the files (message counts, duration, starting time) and
+tells an empty (0-byte) file from one cut short.
 """
 
 import argparse
@@ -59,13 +61,18 @@ def _info(args) -> int:
                        f'{topic.serialization_format}')
         if not topics:
             out.append('Topic information: (none)')
-        if bag.truncations:
-            for cut in bag.truncations:
+        empty = set(bag.empty_files)
+        cuts = [cut for cut in bag.truncations if cut.path not in empty]
+        for path in sorted(empty):
+            out.append(f'Empty:             yes: {path.name} has 0 bytes (nothing was ever '
+                       'written to it)')
+        if cuts:
+            for cut in cuts:
                 out.append(f'Truncated:         yes: {cut.path.name} stops at byte {cut.offset} '
                            f'of {cut.file_size} ({cut.reason})')
             where = bag.path if bag.path.is_dir() else bag.path.parent
             out.append(f'                   run: bag_tool repair {where}')
-        else:
+        elif not empty:
             out.append('Truncated:         no')
         if bag.path.is_dir():
             problems = bag.metadata_problems()

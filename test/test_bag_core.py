@@ -417,7 +417,8 @@ def test_truncated_file_reads_its_complete_prefix(
     assert got == [i * 1_000_000 for i in range(expected)]
     assert {'none': expected == 0, 'some': 0 < expected < 120, 'all': expected == 120}[survives]
     assert bag_tool(['info', str(path)]) == 0
-    assert 'Truncated:         yes' in capsys.readouterr().out
+    said = 'Empty:             yes' if cut == 0 else 'Truncated:         yes'  # 0 bytes: empty
+    assert said in capsys.readouterr().out
 
 
 def _messages_in_chunks(data: bytes, chunks) -> int:
@@ -729,6 +730,16 @@ def _lie(bag: Path, lie: str) -> str:
         info['message_count'] = 999
         info['topics_with_message_count'][0]['message_count'] = 999
         expected = 'message_count is 999, the files hold 20'
+    elif lie == 'duration':   # 20 messages 1 ms apart: 19 ms, not an hour
+        info['duration'] = {'nanoseconds': 3600 * 10**9}
+        expected = 'duration is 3600.000000000 s, the files hold 0.019000000 s'
+    elif lie == 'file duration':
+        info['files'][0]['duration'] = {'nanoseconds': 0}
+        expected = 'lying_0.mcap: duration is 0.000000000 s, the files hold 0.019000000 s'
+    elif lie == 'starting time':
+        info['starting_time'] = {'nanoseconds_since_epoch': T0 - 10**9}
+        expected = (f'starting_time is {(T0 - 10**9) / 1e9:.9f} s, the files hold '
+                    f'{(T0 + 7) / 1e9:.9f} s')
     elif lie == 'missing file':
         info['relative_file_paths'].append('lying_1.mcap')
         expected = 'it lists lying_1.mcap, which does not exist'
@@ -739,7 +750,8 @@ def _lie(bag: Path, lie: str) -> str:
     return expected
 
 
-@pytest.mark.parametrize('lie', ['message count', 'missing file', 'storage id'])
+@pytest.mark.parametrize('lie', ['message count', 'duration', 'file duration',
+                                 'starting time', 'missing file', 'storage id'])
 def test_a_lying_metadata_yaml_is_reported_and_repaired(tmp_path, lie, capsys):
     bag = write_joint_bag(tmp_path / 'lying', 20)
     expected = _lie(bag, lie)
@@ -789,3 +801,27 @@ def test_memory_per_chunk_stays_small(tmp_path):
         assert rb.message_count == 2100 * 5
     with open(tmp_path / 'long' / 'long_0.mcap', 'rb') as handle:
         assert len(make_reader(handle).get_summary().chunk_indexes) == 2100
+
+
+@pytest.mark.parametrize('layout', ['directory', 'file'])
+def test_a_0_byte_mcap_is_called_empty_not_cut_nor_foreign(tmp_path, layout, capsys):
+    """A recorder stopped before its first write leaves a 0-byte file: say "empty"."""
+    from periwave_ros.core.analysis import analyze_bag
+    bag = tmp_path / 'trial'
+    bag.mkdir()
+    path = bag / 'trial_0.mcap'
+    path.write_bytes(b'')
+    target = bag if layout == 'directory' else path
+    with open_bag(target) as reader:
+        assert reader.empty and reader.empty_files == [path]
+    assert bag_tool(['info', str(target)]) == 0
+    out = capsys.readouterr().out
+    assert 'Empty:             yes: trial_0.mcap has 0 bytes' in out, out
+    assert 'Truncated' not in out and 'MCAP magic' not in out, out
+    result = analyze_bag(target)
+    assert result.excluded == 'empty bag (0-byte file: nothing was ever recorded)'
+    # a file cut inside its magic is not empty: it says where it stops
+    path.write_bytes(b'\x89MC')
+    with open_bag(target) as reader:
+        assert not reader.empty and reader.truncations[0].reason == \
+            'file ends inside the MCAP magic'

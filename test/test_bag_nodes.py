@@ -933,3 +933,28 @@ def test_topic_prefix_is_checked(prefix, ok):
     assert (R.check_topic_prefix(prefix) == '') is ok
     assert R.replay_name('/motor_states', prefix if ok else '') in (
         '/motor_states', prefix + '/motor_states')
+
+
+@pytest.mark.parametrize('offset, played', [('1.0e+6', False), ('0.435', True)])
+def test_a_start_offset_past_the_end_is_refused_with_the_duration(tmp_path, offset, played):
+    """30 messages 15 ms apart last 0.435 s (+3 ns): an offset beyond plays nothing."""
+    write_test_bag(tmp_path / 'bag')
+    result = run_player(tmp_path / 'bag', '-p', f'start_offset:={offset}')
+    output = result.stdout + result.stderr
+    if played:   # the last message is at the offset: it is played
+        assert result.returncode == 0 and 'playback finished (1 messages)' in output, output
+    else:
+        assert result.returncode == 1, output
+        assert (f'start_offset 1e+06 s is past the end of {tmp_path / "bag"}, which lasts '
+                '0.435 s') in output, output
+        assert 'Traceback' not in output
+
+
+def test_a_0_byte_mcap_is_empty_to_the_player(tmp_path):
+    empty = tmp_path / 'empty.mcap'
+    empty.write_bytes(b'')
+    result = run_player(empty)
+    output = result.stdout + result.stderr
+    assert result.returncode == 1, output
+    assert f'nothing to play: {empty} is empty (empty.mcap has 0 bytes' in output, output
+    assert 'truncated' not in output

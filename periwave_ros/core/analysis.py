@@ -243,6 +243,7 @@ def analyze_bag(path, *, clock: str = 'stamp', max_gap: float = DEFAULT_MAX_GAP,
     path = Path(path)
     try:
         with open_bag(path) as reader:
+            empty = reader.empty
             record = dict(reader.metadata().get(TRIAL_METADATA_NAME, {}))
             clean = reader.has_metadata_yaml and not reader.truncated
             topics = reader.topics()
@@ -254,7 +255,9 @@ def analyze_bag(path, *, clock: str = 'stamp', max_gap: float = DEFAULT_MAX_GAP,
     phase_topic = next((name for name, info in topics.items()
                         if name.rstrip('/').endswith('gait_phase')
                         and info.type_name == 'sensor_msgs/msg/JointState'), None)
-    if record.get('status') == 'aborted':
+    if empty:
+        result.excluded = 'empty bag (0-byte file: nothing was ever recorded)'
+    elif record.get('status') == 'aborted':
         result.excluded = f'aborted: {record.get("abort_reason") or "no reason given"}'
     elif not record:
         result.excluded = 'no trial record (not a trial_runner bag)'

@@ -35,6 +35,8 @@ from .metadata import METADATA_FILE, read_metadata_yaml
 _OP_HEADER, _OP_FOOTER, _OP_CHUNK = 0x01, 0x02, 0x06
 _REC_HEAD = struct.Struct('<BQ')
 _TIME_MAX = (1 << 64) - 1
+#: The truncation reason of a 0-byte file: the recorder created it and never wrote to it.
+EMPTY_FILE_REASON = 'the file is empty (0 bytes): nothing was ever written to it'
 #: What a malformed record makes the mcap library raise while parsing it.
 _PARSE_ERRORS = (McapError, struct.error, ValueError, UnicodeDecodeError, KeyError)
 
@@ -133,6 +135,9 @@ class _McapFile:
         self.size = self._handle.tell()
         head = self._read(0, 8)
         if head != MCAP_MAGIC:
+            if not head:
+                self._truncate(0, EMPTY_FILE_REASON)
+                return
             if len(head) < 8 and MCAP_MAGIC.startswith(head):
                 self._truncate(0, 'file ends inside the MCAP magic')
                 return
@@ -405,6 +410,16 @@ class BagReader:
         return bool(self.truncations)
 
     @property
+    def empty_files(self) -> list[Path]:
+        """The files of 0 bytes (also listed in :attr:`truncations`, as cut at byte 0)."""
+        return [f.path for f in self._files if f.size == 0]
+
+    @property
+    def empty(self) -> bool:
+        """Every file of the bag has 0 bytes: nothing was recorded, nor even begun."""
+        return bool(self._files) and all(f.size == 0 for f in self._files)
+
+    @property
     def complete(self) -> bool:
         """Every file has its summary and metadata.yaml exists (for a directory)."""
         return all(f.has_summary for f in self._files) and (
@@ -443,7 +458,7 @@ class BagReader:
         return problems + self._count_problems(info, names)
 
     def _count_problems(self, info: dict[str, Any], names: dict[str, _McapFile]) -> list[str]:
-        problems = []
+        problems = self._time_problems(info, names)
         if _int_or_none(info.get('message_count')) != self.message_count:
             problems.append(f'message_count is {info.get("message_count")!r}, the files hold '
                             f'{self.message_count}')
@@ -469,6 +484,30 @@ class BagReader:
                 problems.append(f'{name}: message_count is {count!r}, the files hold '
                                 f'{topics[name].message_count}')
         problems += [f'topic {name} is not listed' for name in topics if name not in described]
+        return problems
+
+    def _time_problems(self, info: dict[str, Any], names: dict[str, _McapFile]) -> list[str]:
+        """Where ``duration`` and ``starting_time`` (of the bag, of each file) disagree."""
+        problems = []
+
+        def compare(where: str, entry: dict[str, Any], start: int | None, end: int | None):
+            if start is None:  # no message: rosbag2 writes 0 for both
+                start = end = 0
+            for key, inner, actual in (('duration', 'nanoseconds', end - start),
+                                       ('starting_time', 'nanoseconds_since_epoch', start)):
+                value = entry.get(key)
+                stated = _int_or_none(value.get(inner)) if isinstance(value, dict) else None
+                if stated != actual:
+                    shown = f'{stated / 1e9:.9f} s' if stated is not None else repr(value)
+                    problems.append(f'{where}{key} is {shown}, the files hold '
+                                    f'{actual / 1e9:.9f} s')
+
+        compare('', info, self.start_time_ns, self.end_time_ns)
+        for entry in info.get('files') or []:
+            file = names.get(Path(str(entry.get('path', ''))).name) \
+                if isinstance(entry, dict) else None
+            if file is not None:
+                compare(f'{file.path.name}: ', entry, file.start_time, file.end_time)
         return problems
 
     @property
