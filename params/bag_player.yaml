@@ -10,5 +10,7 @@ bag_player:
     start_offset: 0.0  # [s] [0, 1e+09] read-only
     publish_clock: false  # read-only
     topic_prefix: '/replay'  # read-only
+    prefix_topics: 'acted_on'  # one of 'acted_on', 'all' read-only
+    discovery_time: 1.0  # [s] [0, 10] read-only
     allow_motor_topics: false  # read-only
     wait_for_subscribers_timeout: 5.0  # [s] [0, 60] read-only

@@ -7,11 +7,18 @@ log times, scaled by ``rate`` and scheduled against the monotonic clock from one
 sleep errors never add up. Before the first message the player waits (at most
 ``wait_for_subscribers_timeout``) until every played topic has a matched subscriber.
 
-A replay must not act on a running robot: every topic is published under ``topic_prefix``
-(``/replay`` by default), so no live node receives an old ``bridge_state`` or
-``motor_states``. Topics that drive motors (``joint_targets``, ``motor_goals``) are refused
-unless ``allow_motor_topics`` is true; then they are published under their recorded names
-with ``header.stamp`` set to now, so the bridge takes them as fresh, through its goal slew.
+A replay must not act on a running robot, and a lab looking at a bag wants it under its
+recorded names (as ``ros2 bag play`` does: the Foxglove layout and RViz then show it). With
+``prefix_topics`` ``acted_on`` (the default) the player watches the graph for
+``discovery_time``, then publishes under ``topic_prefix`` (``/replay``) only the topics a live
+node of ours that acts on them subscribes to (bridge, kinematics, gait, trial runner, bringup:
+no live gait receives an old ``bridge_state``), and every other topic under its recorded name;
+a topic so published that such a node subscribes to later is no longer played (said once).
+With ``all`` every topic goes under the prefix. Topics that drive motors (``joint_targets``,
+``motor_goals``) are refused while any acting node of ours is in the domain (with ``all``:
+always), unless ``allow_motor_topics`` is true; then they are published under their recorded
+names with ``header.stamp`` set to now, so the bridge takes them as fresh, through its goal
+slew. The player says at start where each topic goes and why.
 
 Exit status of the executable: 0 played to the end, 1 nothing to play or bad parameters,
 2 the bag cannot be read (the log names file and byte offset), 3 playback failed (the log
@@ -27,6 +34,8 @@ from builtin_interfaces.msg import Time
 from periwave_ros.core import recording as R
 from periwave_ros.core.bag import BagError, BagFormatError, open_bag
 from periwave_ros.core.params import ParamError
+from periwave_ros.core.topic_selection import PREFIX_ALL
+from periwave_ros.ros_graph import acting_nodes, acting_subscribers
 from periwave_ros.ros_main import run_node
 from periwave_ros.ros_params import NodeParameters
 import rclpy
@@ -39,6 +48,9 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
+
+#: How often the playback thread looks for acting nodes subscribing to recorded names [s].
+GRAPH_WATCH_PERIOD_S = 0.25
 
 #: After every topic has matched, wait this long before the first message [s]: matching is
 #: seen on the publisher's side first, and a best-effort subscriber may need a moment more.
@@ -92,6 +104,12 @@ class BagPlayer(Node):
         self._reader = None
         self._topic_publishers: Dict[str, object] = {}
         self._restamp: Dict[str, type] = {}  # motor topics: message type to re-stamp with
+        self._names: Dict[str, str] = {}  # played topic -> the name it is published under
+        self._watched: List[str] = []  # published under the recorded name, not re-stamped
+        self._dropped: Dict[str, str] = {}  # topic -> the acting nodes that subscribed later
+        self._next_watch = 0.0
+        self._acted: Dict[str, str] = {}
+        self._kinds: Dict[str, tuple] = {}  # topic -> (message type, QoS profile)
         self._clock_publisher = None
         self._thread: Optional[threading.Thread] = None
         self._stop = threading.Event()
@@ -143,6 +161,7 @@ class BagPlayer(Node):
                               'to its last): nothing would be played')
         infos = self._reader.topics()
         selected = self._select(infos, p)
+        selected = self._choose_names(selected, p)
         for topic in selected:
             info = infos[topic]
             try:
@@ -150,7 +169,7 @@ class BagPlayer(Node):
             except ImportError as error:
                 self.get_logger().warning(f'not playing {topic}: {error}')
                 continue
-            motor = R.is_motor_topic(topic)
+            motor = R.is_motor_topic(topic) and p.allow_motor_topics
             if motor:
                 if not hasattr(msg_type(), 'header'):
                     self.get_logger().warning(
@@ -167,9 +186,10 @@ class BagPlayer(Node):
             offer, warning = R.adapt_offer_to_recorded_offers(offers)
             if warning:
                 self.get_logger().warning(f'{topic}: {warning}')
-            name = topic if motor else R.replay_name(topic, p.topic_prefix)
+            name = self._names[topic]
+            self._kinds[topic] = (msg_type, profile_from_offer(offer))
             self._topic_publishers[topic] = self.create_publisher(
-                msg_type, name, profile_from_offer(offer))
+                msg_type, name, self._kinds[topic][1])
         if not self._topic_publishers:
             raise PlayerError(f'nothing to play from {p.bag}')
         self._announce(p)
@@ -194,21 +214,129 @@ class BagPlayer(Node):
             f'{bag}: metadata.yaml disagrees with the files, which are played as they are: '
             + '; '.join(problems) + f' (`bag_tool repair {bag}` rewrites it)')
 
+    def _choose_names(self, selected: List[str], p) -> List[str]:
+        """
+        Decide the name each topic is published under; return the topics still played.
+
+        ``all``: every topic under the prefix, motor topics refused. ``acted_on``: after
+        ``discovery_time`` of the graph, the topics an acting node subscribes to under the
+        prefix, motor topics refused while any acting node is in the domain, the rest under
+        their recorded names. Allowed motor topics: the recorded name, re-stamped.
+        """
+        everything = p.prefix_topics == PREFIX_ALL
+        acted, live = {}, []
+        if not everything:
+            if p.discovery_time > 0:
+                self._stop.wait(p.discovery_time)
+            acted = acting_subscribers(self, selected)
+            live = acting_nodes(self)
+        played, refused = [], []
+        for topic in selected:
+            if R.is_motor_topic(topic):
+                if p.allow_motor_topics:
+                    self._names[topic] = topic
+                elif everything or live:
+                    refused.append(topic)
+                    continue
+                else:
+                    self._names[topic] = topic
+                    self._watched.append(topic)
+            elif everything or topic in acted:
+                self._names[topic] = R.replay_name(topic, p.topic_prefix)
+                if not p.topic_prefix:
+                    self._watched.append(topic)  # told: the warning below
+            else:
+                self._names[topic] = topic
+                self._watched.append(topic)
+            played.append(topic)
+        self._acted = acted
+        if refused:
+            self._log_refused(refused, 'prefix_topics is all' if everything else
+                              'live nodes of ours are in the domain: ' + ', '.join(live))
+        if not p.topic_prefix:
+            self._watched = [t for t in self._watched if t not in acted]
+        return played
+
+    def _log_refused(self, refused: List[str], why: str) -> None:
+        self.get_logger().warning(
+            'refusing to publish ' + ', '.join(refused) + f': these topics drive the motors '
+            f'({why}); set allow_motor_topics:=true to replay them')
+
+    def _log_prefixed(self, prefixed: List[str], p) -> None:
+        why = ('prefix_topics is all' if p.prefix_topics == PREFIX_ALL else
+               'live nodes of ours use them: ' + '; '.join(
+                   f'{t} by {self._acted[t]}' for t in prefixed))
+        self.get_logger().info(
+            f'replaying under {p.topic_prefix} (topic_prefix), where no live node listens: '
+            + ', '.join(self._names[t] for t in prefixed) + f' ({why})')
+
+    def _reroute(self) -> None:
+        """
+        Before the first message: route again what live nodes found since load() use.
+
+        Discovery on a loaded machine can take longer than ``discovery_time``; nothing has
+        been published yet, so a topic planned under its recorded name that an acting node
+        uses now goes under the prefix (a motor topic: refused) and is waited for again.
+        """
+        p = self._params.values
+        if not self._watched:
+            return
+        acted = acting_subscribers(self, self._watched)
+        live = acting_nodes(self)
+        refused = [t for t in self._watched if R.is_motor_topic(t) and (live or t in acted)]
+        moved = [t for t in acted if t not in refused]
+        for topic in refused:
+            self.destroy_publisher(self._topic_publishers.pop(topic))
+            self._watched.remove(topic)
+        if refused:
+            self._log_refused(refused, 'live nodes of ours are in the domain: '
+                              + ', '.join(live))
+        for topic in moved:
+            self._acted[topic] = acted[topic]
+            self._watched.remove(topic)
+            if not p.topic_prefix:
+                continue
+            self.destroy_publisher(self._topic_publishers[topic])
+            self._names[topic] = R.replay_name(topic, p.topic_prefix)
+            msg_type, profile = self._kinds[topic]
+            self._topic_publishers[topic] = self.create_publisher(
+                msg_type, self._names[topic], profile)
+        if moved and p.topic_prefix:
+            self._log_prefixed(moved, p)
+            self._wait_for_subscribers(moved)
+        elif moved:
+            self.get_logger().warning(
+                'topic_prefix is empty: replaying under the recorded names, where live nodes '
+                'act on ' + '; '.join(f'{t} ({self._acted[t]})' for t in moved))
+
     def _announce(self, p) -> None:
-        """Say at start where the replay goes and what in it a live stack would act on."""
+        """Say at start where the replay goes, and why."""
         log = self.get_logger()
-        plain = [t for t in self._topic_publishers if t not in self._restamp]
-        if p.topic_prefix:
-            log.info(f'replaying under {p.topic_prefix} (topic_prefix), where no live node '
-                     f'listens: ' + ', '.join(R.replay_name(t, p.topic_prefix)
-                                              for t in sorted(plain)))
-        else:
-            acted_on = sorted(t for t in plain if R.acted_on_by_live_nodes(t))
+        plain = sorted(t for t in self._topic_publishers if t not in self._restamp)
+        prefixed = [t for t in plain if self._names[t] != t]
+        recorded = [t for t in plain if self._names[t] == t]
+        if prefixed:
+            self._log_prefixed(prefixed, p)
+        if recorded and p.prefix_topics == PREFIX_ALL:  # and topic_prefix is empty
+            acted_on = [t for t in recorded if R.acted_on_by_live_nodes(t)]
             if acted_on:
                 log.warning('topic_prefix is empty: replaying under the recorded names, where '
                             'a running stack acts on ' + ', '.join(acted_on)
                             + ' (an old bridge_state pauses a live gait, old motor_states '
                             'feed the live kinematics)')
+        elif recorded:
+            acted_on = [t for t in recorded if t in self._acted]
+            if acted_on:
+                log.warning('topic_prefix is empty: replaying under the recorded names, where '
+                            'live nodes act on ' + '; '.join(
+                                f'{t} ({self._acted[t]})' for t in acted_on)
+                            + ' (an old bridge_state pauses a live gait, old motor_states '
+                            'feed the live kinematics)')
+            others = [t for t in recorded if t not in self._acted]
+            if others:
+                log.info('replaying under the recorded names (no live node of ours uses '
+                         'them; one that takes one up later stops it): '
+                         + ', '.join(others))
         if self._restamp:
             log.warning('allow_motor_topics: PUBLISHING ' + ', '.join(sorted(self._restamp))
                         + ' to any running bridge, header.stamp re-stamped to now: the robot '
@@ -263,13 +391,6 @@ class BagPlayer(Node):
             selected = [t for t in wanted if t in infos]
         else:
             selected = sorted(infos)
-        if not p.allow_motor_topics:
-            refused = [t for t in selected if R.is_motor_topic(t)]
-            if refused:
-                self.get_logger().warning(
-                    'refusing to publish ' + ', '.join(refused) + ': these topics drive the '
-                    'motors; set allow_motor_topics:=true to replay them')
-            selected = [t for t in selected if t not in refused]
         return selected
 
     # -- playback thread -----------------------------------------------------------------
@@ -277,6 +398,7 @@ class BagPlayer(Node):
         code = 0
         try:
             self._wait_for_subscribers()
+            self._reroute()
             loop = self._params.values.loop
             while not self._stop.is_set():
                 self._play_once()
@@ -302,15 +424,16 @@ class BagPlayer(Node):
         if not self.done.done():
             self.done.set_result(self.exit_code)
 
-    def _wait_for_subscribers(self) -> None:
+    def _wait_for_subscribers(self, topics: Optional[List[str]] = None) -> None:
         timeout = self._params.values.wait_for_subscribers_timeout
         if timeout <= 0:
             return
         deadline = time.monotonic() + timeout
-        missing = list(self._topic_publishers)
+        topics = list(self._topic_publishers) if topics is None else topics
+        missing = list(topics)
         while not self._stop.is_set():
-            missing = [t for t, pub in self._topic_publishers.items()
-                       if pub.get_subscription_count() == 0]
+            missing = [t for t in topics
+                       if self._topic_publishers[t].get_subscription_count() == 0]
             if not missing or time.monotonic() >= deadline:
                 break
             self._stop.wait(0.02)
@@ -336,6 +459,9 @@ class BagPlayer(Node):
         for message in itertools.chain((first,), messages):
             if not self._sleep_until(message.log_time_ns):
                 return
+            self._watch_graph()
+            if message.topic in self._dropped:
+                continue
             if self._clock_publisher is not None:
                 sec, nanosec = divmod(message.log_time_ns, 1_000_000_000)
                 self._clock_publisher.publish(Clock(clock=Time(sec=sec, nanosec=nanosec)))
@@ -347,6 +473,21 @@ class BagPlayer(Node):
                 data = serialize_message(msg)
             publishers[message.topic].publish(data)
             self.published_count += 1
+
+    def _watch_graph(self) -> None:
+        """Stop a topic under its recorded name that an acting node subscribes to now."""
+        if not self._watched or time.monotonic() < self._next_watch:
+            return
+        self._next_watch = time.monotonic() + GRAPH_WATCH_PERIOD_S
+        for topic, nodes in acting_subscribers(self, self._watched).items():
+            self._dropped[topic] = nodes
+            self._watched.remove(topic)
+            # gone from the graph, and with it a latched message kept for late joiners
+            self.destroy_publisher(self._topic_publishers[topic])
+            self.get_logger().error(
+                f'no longer replaying {topic}: a live node of ours uses it now ({nodes}) and '
+                'would act on the replay or see it mixed with live data (restart the player to '
+                'replay it under topic_prefix)')
 
     def _sleep_until(self, log_ns: int) -> bool:
         """Wait until the message logged at ``log_ns`` is due; False if stopped meanwhile."""

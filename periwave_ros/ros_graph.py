@@ -1,6 +1,8 @@
 """What the ROS graph says about a topic's endpoints, in words for a log line or a refusal."""
 
-from typing import Iterable, List
+from typing import Dict, Iterable, List
+
+from periwave_ros.core.topic_selection import is_acting_node
 
 UNKNOWN_NAME = '_NODE_NAME_UNKNOWN_'  # rmw's name for a node whose name is not discovered yet
 INTAKE_SUFFIX = '_intake'  # bag_recorder's subscriptions live on a node '<its name>_intake'
@@ -33,3 +35,31 @@ def unrecorded(node, topics: Iterable[str], recorder: str = 'bag_recorder') -> L
                    for info in node.get_subscriptions_info_by_topic(topic)):
             missing.append(topic)
     return missing
+
+
+def acting_nodes(node) -> List[str]:
+    """Return the live nodes of the domain that act on what they hear (``/ns/name``), sorted."""
+    return sorted(f'{ns.rstrip("/")}/{name}'
+                  for name, ns in node.get_node_names_and_namespaces()
+                  if is_acting_node(name))
+
+
+def acting_subscribers(node, topics: Iterable[str]) -> Dict[str, str]:
+    """
+    Return ``{topic: who}`` for those of ``topics`` that a live acting node uses.
+
+    ``who`` names the acting nodes (:data:`~periwave_ros.core.topic_selection.ACTING_NODE_NAMES`,
+    and any whose name is not discovered yet) subscribed to the topic, which would act on a
+    replay there, and those publishing it live, whose messages a replay there would mix with.
+    """
+    found = {}
+    for topic in topics:
+        parts = []
+        for verb, endpoints in (('subscribed', node.get_subscriptions_info_by_topic(topic)),
+                                ('publishing', node.get_publishers_info_by_topic(topic))):
+            acting = [info for info in endpoints if is_acting_node(info.node_name)]
+            if acting:
+                parts.append(f'{node_names(acting)} {verb}')
+        if parts:
+            found[topic] = ', '.join(parts)
+    return found

@@ -686,7 +686,7 @@ def test_player_replays_with_timing_and_refuses_motor_topics(rclpy_context, tmp_
         listener.create_subscription(JointState, topic, motor.append, qos)
     player = BagPlayer(context=rclpy_context, parameter_overrides=[
         Parameter('bag', value=str(tmp_path / 'bag')),
-        Parameter('rate', value=rate),
+        Parameter('rate', value=rate), Parameter('prefix_topics', value='all'),
         Parameter('wait_for_subscribers_timeout', value=1.0)])
     try:
         assert player.load() == ['/play_js', '/play_pose']
@@ -939,7 +939,8 @@ def test_topic_prefix_is_checked(prefix, ok):
 def test_a_start_offset_past_the_end_is_refused_with_the_duration(tmp_path, offset, played):
     """30 messages 15 ms apart last 0.435 s (+3 ns): an offset beyond plays nothing."""
     write_test_bag(tmp_path / 'bag')
-    result = run_player(tmp_path / 'bag', '-p', f'start_offset:={offset}')
+    result = run_player(tmp_path / 'bag', '-p', f'start_offset:={offset}',
+                        '-p', 'topics:=[/play_js]')
     output = result.stdout + result.stderr
     if played:   # the last message is at the offset: it is played
         assert result.returncode == 0 and 'playback finished (1 messages)' in output, output
@@ -958,3 +959,156 @@ def test_a_0_byte_mcap_is_empty_to_the_player(tmp_path):
     assert result.returncode == 1, output
     assert f'nothing to play: {empty} is empty (empty.mcap has 0 bytes' in output, output
     assert 'truncated' not in output
+
+
+# -- replays a lab can look at (issue 21.2) ------------------------------------------------
+
+LAYOUT = REPO / 'share' / 'foxglove' / 'periwave_twin.json'
+LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def layout_topics():
+    """Return the topics the shipped Foxglove layout shows (3D panel and plot paths)."""
+    import json
+    import re
+    config = json.loads(LAYOUT.read_text())['configById']
+    topics = set(config['3D!periwave']['topics'])
+    for panel in config.values():
+        for path in panel.get('paths', []):
+            topics.add(re.match(r'(/[a-z_/]+)\.', path['value']).group(1))
+    return topics
+
+
+def write_robot_bag(bag_dir, seconds=1.0, rate_hz=50):
+    """Write what a walking robot's recording holds: its joints, targets, pose and states."""
+    writer = BagWriter(bag_dir)
+    latched = ('- history: keep_last\n  depth: 1\n  reliability: reliable\n'
+               '  durability: transient_local\n  deadline:\n    sec: 0\n    nsec: 0\n'
+               '  lifespan:\n    sec: 0\n    nsec: 0\n  liveliness: automatic\n'
+               '  liveliness_lease_duration:\n    sec: 0\n    nsec: 0\n'
+               '  avoid_ros_namespace_conventions: false')
+    for topic, type_name in (('/joint_states', 'sensor_msgs/msg/JointState'),
+                             ('/joint_targets', 'sensor_msgs/msg/JointState'),
+                             ('/motor_states', 'sensor_msgs/msg/JointState'),
+                             ('/mocap/pose', 'geometry_msgs/msg/PoseStamped')):
+        writer.add_topic(topic, type_name)
+    writer.add_topic('/bridge_state', 'std_msgs/msg/String', offered_qos_profiles=latched)
+    start = 1_700_000_000_000_000_000
+    writer.write('/bridge_state', serialize_message(String(data='ready')), start)
+    names = [f'joint{j}_{dof}' for j in range(1, 5) for dof in ('pitch', 'length')]
+    for index in range(int(seconds * rate_hz)):
+        log_ns = start + 1 + index * (10**9 // rate_hz)
+        joints = JointState(name=names, position=[0.01 * index, 0.005] * 4)
+        joints.header.stamp.sec = 1000 + index
+        for offset, topic in enumerate(('/joint_states', '/joint_targets', '/motor_states')):
+            writer.write(topic, serialize_message(joints), log_ns + offset)
+        pose = PoseStamped()
+        pose.header.frame_id = 'world'
+        pose.pose.orientation.w = 1.0
+        writer.write('/mocap/pose', serialize_message(pose), log_ns + 3)
+    writer.close()
+
+
+def start_player(bag, *extra):
+    return subprocess.Popen(
+        [sys.executable, '-m', 'periwave_ros.bag_player', '--ros-args', '-p', f'bag:={bag}',
+         '-p', 'wait_for_subscribers_timeout:=3.0', *extra],
+        env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def count_on(node, received, topics, msg_type_of):
+    for topic in topics:
+        received[topic] = []
+        qos = LATCHED_QOS if topic.endswith('bridge_state') else 100
+        node.create_subscription(msg_type_of(topic), topic, received[topic].append, qos)
+
+
+def _type_of(topic):
+    from visualization_msgs.msg import MarkerArray
+    if topic.endswith('bridge_state'):
+        return String
+    return {'/mocap/pose': PoseStamped, '/robot_markers': MarkerArray}.get(topic, JointState)
+
+
+def test_replay_into_a_domain_without_a_robot_uses_the_recorded_names(rclpy_context, tmp_path):
+    """No acting node of ours: every topic keeps its name; live robot_markers draws the replay."""
+    from periwave_ros.robot_markers import RobotMarkersNode
+    write_robot_bag(tmp_path / 'bag')
+    markers = RobotMarkersNode(context=rclpy_context)   # a viewer: it acts on nothing
+    viewer = rclpy.create_node('foxglove_like_viewer', context=rclpy_context)
+    received = {}
+    shown = layout_topics()
+    assert shown == {'/joint_states', '/joint_targets', '/mocap/pose', '/robot_markers'}
+    count_on(viewer, received, sorted(shown | {'/bridge_state', '/motor_states'}), _type_of)
+    with Spinner(rclpy_context, markers, viewer):
+        player = start_player(tmp_path / 'bag')
+        output, _ = player.communicate(timeout=60)
+        wait_for(lambda: received['/robot_markers'], 10, 'the live markers')
+    for node in (markers, viewer):
+        node.destroy_node()
+    assert player.returncode == 0, output
+    assert 'replaying under the recorded names (no live node of ours uses them' in output
+    assert '/replay' not in output and 'refusing' not in output, output
+    for topic in ('/joint_states', '/joint_targets', '/motor_states', '/mocap/pose'):
+        assert len(received[topic]) == 50, (topic, output)
+    assert [m.data for m in received['/bridge_state']] == ['ready']
+
+
+def test_replay_beside_a_live_stack_keeps_its_topics_away(rclpy_context, tmp_path):
+    """A live gait and kinematics: what they use goes under /replay, motor topics refused."""
+    from periwave_ros.cable_kinematics import CableKinematicsNode
+    from periwave_ros.gait_generator import GaitGeneratorNode
+    write_robot_bag(tmp_path / 'bag')
+    gait = GaitGeneratorNode(context=rclpy_context)
+    kinematics = CableKinematicsNode(context=rclpy_context)
+    viewer = rclpy.create_node('replay_viewer', context=rclpy_context)
+    received = {}
+    count_on(viewer, received, ['/replay/bridge_state', '/replay/motor_states',
+                                '/replay/joint_states', '/mocap/pose'], _type_of)
+    with Spinner(rclpy_context, gait, kinematics, viewer):
+        player = start_player(tmp_path / 'bag')
+        wait_for(lambda: received['/mocap/pose'], 30, 'the replay')
+        endpoints = {topic: sorted(i.node_name for i in viewer.get_publishers_info_by_topic(
+            topic)) for topic in ('/bridge_state', '/motor_states', '/joint_states',
+                                  '/joint_targets', '/mocap/pose')}
+        output, _ = player.communicate(timeout=60)
+    for node in (gait, kinematics, viewer):
+        node.destroy_node()
+    assert player.returncode == 0, output
+    # only the live nodes publish what they use; the pose nobody of ours uses keeps its name
+    assert endpoints == {'/bridge_state': [], '/motor_states': [],
+                         '/joint_states': ['cable_kinematics'],
+                         '/joint_targets': ['gait_generator'], '/mocap/pose': ['bag_player']}
+    assert ('refusing to publish /joint_targets: these topics drive the motors (live nodes of '
+            'ours are in the domain: /cable_kinematics, /gait_generator)') in output, output
+    assert 'replaying under /replay (topic_prefix)' in output
+    assert '/motor_states by /cable_kinematics, /gait_generator subscribed' in output
+    assert '/joint_states by /cable_kinematics publishing' in output, output
+    for topic in ('/replay/motor_states', '/replay/joint_states', '/mocap/pose'):
+        assert len(received[topic]) == 50, (topic, output)
+    assert [m.data for m in received['/replay/bridge_state']] == ['ready']
+
+
+def test_a_topic_a_live_node_takes_up_later_is_no_longer_played(rclpy_context, tmp_path):
+    """A kinematics started during the replay: motor_states stops reaching it within 0.5 s."""
+    from periwave_ros.cable_kinematics import CableKinematicsNode
+    write_robot_bag(tmp_path / 'bag', seconds=3.0)
+    viewer = rclpy.create_node('late_viewer', context=rclpy_context)
+    received = {}
+    count_on(viewer, received, ['/motor_states', '/joint_states'], _type_of)
+    with Spinner(rclpy_context, viewer) as spinner:
+        player = start_player(tmp_path / 'bag', '-p', 'topics:=[/motor_states]')
+        wait_for(lambda: len(received['/motor_states']) >= 10, 30, 'the replay')
+        kinematics = CableKinematicsNode(context=rclpy_context)
+        spinner.executor.add_node(kinematics)
+        joined = len(received['/motor_states'])
+        output, _ = player.communicate(timeout=60)
+    for node in (kinematics, viewer):
+        node.destroy_node()
+    assert player.returncode == 0, output
+    assert ('no longer replaying /motor_states: a live node of ours uses it now '
+            '(/cable_kinematics subscribed)') in output, output
+    # at 50 Hz: the watch runs every 0.25 s, discovery of the new node takes a moment more
+    assert joined <= len(received['/motor_states']) <= joined + 50, output
+    assert len(received['/motor_states']) < 150

@@ -76,3 +76,30 @@ def test_no_doc_gives_an_empty_value_that_bash_makes_unparsable():
             if bad.search(line):
                 found.append(f'{path.name}:{number}: {line.strip()}')
     assert found == []
+
+
+def test_the_readme_bag_player_commands_work_as_typed_in_bash(tmp_path):
+    """Every `ros2 run periwave_ros bag_player` line of the README, run through bash."""
+    from periwave_ros.core.bag.writer import BagWriter
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+    bag = tmp_path / 'bag'
+    writer = BagWriter(bag)
+    writer.add_topic('/joint_states', 'sensor_msgs/msg/JointState')
+    for index in range(3):
+        writer.write('/joint_states', serialize_message(JointState()), 10**18 + index * 10**7)
+    writer.close()
+    lines = [line.split('  #')[0] for line in
+             (REPO / 'README.md').read_text(encoding='utf-8').splitlines()
+             if line.startswith('ros2 run periwave_ros bag_player ')]
+    assert len(lines) >= 3, lines
+    for line in lines:
+        command = line.replace('ros2 run periwave_ros bag_player', '"$PLAYER" -m '
+                               'periwave_ros.bag_player').replace('bags/rosbag2_...', str(bag))
+        command += ' -p wait_for_subscribers_timeout:=0.0 -p discovery_time:=0.0'
+        result = subprocess.run(['bash', '-c', command], capture_output=True, text=True,
+                                timeout=60, cwd=REPO,
+                                env=dict(subprocess_env(), PLAYER=sys.executable))
+        output = result.stdout + result.stderr
+        assert result.returncode == 0, (line, output)
+        assert 'playback finished (3 messages)' in output, (line, output)

@@ -42,6 +42,8 @@ from periwave_ros.core.topic_selection import (  # noqa: F401 - re-exported for 
     NOT_RECORDED_BY_DEFAULT,
     PACKAGE_NODE_NAMES,
     PACKAGE_TOPIC_NAMES,
+    PREFIX_ACTED_ON,
+    PREFIX_CHOICES,
     replay_name,
 )
 
@@ -131,21 +133,38 @@ PLAYER_TABLE = P.ParamTable((
     P.ParamSpec('loop', P.BOOL, False, 'Start again at the end instead of exiting.',
                 read_only=True),
     P.ParamSpec('start_offset', P.FLOAT, 0.0,
-                'Skip this much of the bag from its first message.', 's',
+                'Skip this much of the bag from its first message (beyond its last: '
+                'refused, naming the duration).', 's',
                 minimum=0.0, maximum=1e9, read_only=True),
     P.ParamSpec('publish_clock', P.BOOL, False,
                 'Publish the bag time on /clock (rosgraph_msgs/Clock) before each message.',
                 read_only=True),
     P.ParamSpec('topic_prefix', P.STRING, DEFAULT_REPLAY_PREFIX,
-                'Every played topic is published under this prefix (/replay/motor_states), so '
-                'a replay into a domain with a running robot reaches none of its nodes; empty '
-                '= the recorded names (live nodes then act on bridge_state, motor_states, '
-                'joint_states, ...: the player warns). Allowed motor topics are never '
-                'prefixed.', read_only=True),
+                'Prefix of the topics a live node would act on (/replay/motor_states; which '
+                'ones: prefix_topics), so a replay into a domain with a running robot reaches '
+                'none of its nodes; empty = the recorded names for those too (the live nodes '
+                'then act on bridge_state, motor_states, ...: the player warns; in bash write '
+                "-p topic_prefix:='\"\"'). Allowed motor topics are never prefixed.",
+                read_only=True),
+    P.ParamSpec('prefix_topics', P.STRING, PREFIX_ACTED_ON,
+                'Which played topics go under topic_prefix. acted_on: after discovery_time, '
+                'those a live node of ours that acts on topics (bridge, kinematics, gait, '
+                'trial runner, bringup) subscribes to or publishes; the rest keep their '
+                'recorded names, as ros2 bag play does, so Foxglove and RViz show a replay '
+                'into a domain without a robot, and one that such a node uses later is no '
+                'longer played (logged). all: every played topic.', choices=PREFIX_CHOICES,
+                read_only=True),
+    P.ParamSpec('discovery_time', P.FLOAT, 1.0,
+                'With prefix_topics acted_on: how long the player watches the ROS graph for '
+                'live nodes before it chooses the names.', 's', minimum=0.0, maximum=10.0,
+                read_only=True),
     P.ParamSpec('allow_motor_topics', P.BOOL, False,
-                'Also publish topics that drive motors (joint_targets, motor_goals in any '
-                'namespace), under their recorded names with header.stamp re-stamped to now, '
-                'so a running bridge takes them through its goal slew; refused by default.',
+                'Publish topics that drive motors (joint_targets, motor_goals in any '
+                'namespace) under their recorded names with header.stamp re-stamped to now, '
+                'so a running bridge takes them through its goal slew. Otherwise they are '
+                'refused while any live node of ours that acts on topics is in the domain, '
+                'and played as recorded (old stamps, which a bridge refuses as stale) into a '
+                'domain without one (prefix_topics acted_on).',
                 read_only=True),
     P.ParamSpec('wait_for_subscribers_timeout', P.FLOAT, 5.0,
                 'Before the first message, wait until every played topic has a matched '

@@ -40,8 +40,29 @@ MOTOR_TOPIC_NAMES = ('joint_targets', 'motor_goals')
 
 DEFAULT_MOCAP_TOPIC = '/mocap/pose'
 
-#: Where the player publishes a replay by default: under a prefix no live node listens to.
+#: Where the player publishes what a live node of ours would act on: a prefix none listens to.
 DEFAULT_REPLAY_PREFIX = '/replay'
+
+#: Nodes of this package that act on what they subscribe to (pause a gait, compute goals, drive
+#: motors, judge a trial); a replay must not reach them. Viewers (robot_markers) and the
+#: recorder are not among them. Matched by plain name, also with a suffix (``<name>_intake``).
+ACTING_NODE_NAMES = ('dynamixel_bridge', 'cable_kinematics', 'gait_generator', 'trial_runner',
+                     'bringup')
+
+#: ``prefix_topics`` of the player: what goes under ``topic_prefix``.
+PREFIX_ACTED_ON = 'acted_on'   # only the topics a live acting node subscribes to
+PREFIX_ALL = 'all'             # every played topic
+PREFIX_CHOICES = (PREFIX_ACTED_ON, PREFIX_ALL)
+
+#: rmw's name for a node whose name is not discovered yet
+UNKNOWN_NODE_NAME = '_NODE_NAME_UNKNOWN_'
+
+
+def is_acting_node(name: str) -> bool:
+    """Return True for a node (plain name) that acts on what it hears, or an undiscovered one."""
+    if name.startswith(UNKNOWN_NODE_NAME):
+        return True  # cannot tell yet: treated as one that acts
+    return any(name == acting or name.startswith(acting + '_') for acting in ACTING_NODE_NAMES)
 
 
 def last_name(topic: str) -> str:

@@ -411,12 +411,12 @@ class BagReader:
 
     @property
     def empty_files(self) -> list[Path]:
-        """The files of 0 bytes (also listed in :attr:`truncations`, as cut at byte 0)."""
+        """Return the files of 0 bytes (also in :attr:`truncations`, as cut at byte 0)."""
         return [f.path for f in self._files if f.size == 0]
 
     @property
     def empty(self) -> bool:
-        """Every file of the bag has 0 bytes: nothing was recorded, nor even begun."""
+        """Return True when every file has 0 bytes: nothing was recorded, nor even begun."""
         return bool(self._files) and all(f.size == 0 for f in self._files)
 
     @property
