@@ -20,9 +20,9 @@ always), unless ``allow_motor_topics`` is true; then they are published under th
 names with ``header.stamp`` set to now, so the bridge takes them as fresh, through its goal
 slew. The player says at start where each topic goes and why.
 
-Exit status of the executable: 0 played to the end, 1 nothing to play or bad parameters,
-2 the bag cannot be read (the log names file and byte offset), 3 playback failed (the log
-says why).
+Exit status of the executable: 0 played to the end, 1 nothing to play or bad parameters
+(a start_offset past the end), 2 the bag cannot be read (the log names file and byte offset)
+or rcl refused the --ros-args, 3 playback failed (the log says why).
 """
 
 import itertools
@@ -400,7 +400,10 @@ class BagPlayer(Node):
             self._wait_for_subscribers()
             self._reroute()
             loop = self._params.values.loop
-            while not self._stop.is_set():
+            if not self._topic_publishers:
+                code = 1
+                self.get_logger().error('nothing left to play: every topic was refused')
+            while code == 0 and not self._stop.is_set():
                 self._play_once()
                 if not loop:
                     break

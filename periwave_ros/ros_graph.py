@@ -2,7 +2,7 @@
 
 from typing import Dict, Iterable, List
 
-from periwave_ros.core.topic_selection import is_acting_node
+from periwave_ros.core.topic_selection import is_acting_node, is_live_source
 
 UNKNOWN_NAME = '_NODE_NAME_UNKNOWN_'  # rmw's name for a node whose name is not discovered yet
 INTAKE_SUFFIX = '_intake'  # bag_recorder's subscriptions live on a node '<its name>_intake'
@@ -50,14 +50,16 @@ def acting_subscribers(node, topics: Iterable[str]) -> Dict[str, str]:
 
     ``who`` names the acting nodes (:data:`~periwave_ros.core.topic_selection.ACTING_NODE_NAMES`,
     and any whose name is not discovered yet) subscribed to the topic, which would act on a
-    replay there, and those publishing it live, whose messages a replay there would mix with.
+    replay there, and the nodes of the package (these, the twin, robot_markers, ...) that
+    publish it live, whose messages a replay there would be mixed with.
     """
     found = {}
     for topic in topics:
         parts = []
-        for verb, endpoints in (('subscribed', node.get_subscriptions_info_by_topic(topic)),
-                                ('publishing', node.get_publishers_info_by_topic(topic))):
-            acting = [info for info in endpoints if is_acting_node(info.node_name)]
+        for verb, endpoints, counts in (
+                ('subscribed', node.get_subscriptions_info_by_topic(topic), is_acting_node),
+                ('publishing', node.get_publishers_info_by_topic(topic), is_live_source)):
+            acting = [info for info in endpoints if counts(info.node_name)]
             if acting:
                 parts.append(f'{node_names(acting)} {verb}')
         if parts:

@@ -1112,3 +1112,17 @@ def test_a_topic_a_live_node_takes_up_later_is_no_longer_played(rclpy_context, t
     # at 50 Hz: the watch runs every 0.25 s, discovery of the new node takes a moment more
     assert joined <= len(received['/motor_states']) <= joined + 50, output
     assert len(received['/motor_states']) < 150
+
+
+@pytest.mark.parametrize('name, acting, source', [
+    ('dynamixel_bridge', True, True), ('cable_kinematics', True, True),
+    ('gait_generator', True, True), ('trial_runner', True, True), ('bringup', True, True),
+    ('dynamixel_bridge_intake', True, True), ('_NODE_NAME_UNKNOWN_42', True, True),
+    ('twin', False, True), ('robot_markers', False, True), ('virtual_servos', False, True),
+    ('bag_player', False, False), ('bag_recorder_intake', False, False),
+    ('foxglove_bridge', False, False), ('gait_generator2', False, False),
+])
+def test_which_live_nodes_keep_a_replay_away(name, acting, source):
+    from periwave_ros.core.topic_selection import is_acting_node, is_live_source
+    assert is_acting_node(name) is acting
+    assert is_live_source(name) is source

@@ -149,7 +149,8 @@ PLAYER_TABLE = P.ParamTable((
     P.ParamSpec('prefix_topics', P.STRING, PREFIX_ACTED_ON,
                 'Which played topics go under topic_prefix. acted_on: after discovery_time, '
                 'those a live node of ours that acts on topics (bridge, kinematics, gait, '
-                'trial runner, bringup) subscribes to or publishes; the rest keep their '
+                'trial runner, bringup) subscribes to, or a node of ours publishes live '
+                '(the twin its pose, ...); the rest keep their '
                 'recorded names, as ros2 bag play does, so Foxglove and RViz show a replay '
                 'into a domain without a robot, and one that such a node uses later is no '
                 'longer played (logged). all: every played topic.', choices=PREFIX_CHOICES,

@@ -65,6 +65,12 @@ def is_acting_node(name: str) -> bool:
     return any(name == acting or name.startswith(acting + '_') for acting in ACTING_NODE_NAMES)
 
 
+def is_live_source(name: str) -> bool:
+    """Return True for a node of the package (or an undiscovered one) publishing live data."""
+    return is_acting_node(name) or any(
+        name == ours or name.startswith(ours + '_') for ours in PACKAGE_NODE_NAMES)
+
+
 def last_name(topic: str) -> str:
     """Return the last component of a topic name: ``/robot/joint_targets`` → ``joint_targets``."""
     return topic.rstrip('/').rsplit('/', 1)[-1]
