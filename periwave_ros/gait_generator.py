@@ -2,13 +2,15 @@
 gait_generator: publishes the vertical + peristaltic wave as joint targets.
 
 Topics: ``joint_targets`` (sensor_msgs/JointState), ``gait_phase`` (sensor_msgs/JointState:
-wave phase, cycle index, envelope), ``gait_state`` (std_msgs/String, latched).
+wave phase, cycle index, envelope, and the durations of the ramp and slew in use),
+``gait_state`` (std_msgs/String, latched).
 Services: ``~/start``, ``~/stop``, ``~/pause`` (std_srvs/Trigger). Subscribes ``bridge_state``
 and ``motor_states``: it pauses the gait (the commanded pose holds) when the bridge faults or
 falls silent, and refuses ``~/start`` until the bridge follows again. It refuses to start
 beside a node of its own name, and pauses while ``joint_targets`` has a second publisher.
 Parameters: see README or ``periwave_ros.core.config.GAIT_SPECS``. All wave logic lives in
-``periwave_ros.core.gait``.
+``periwave_ros.core.gait``. A live change is slewed slower, and a start or stop ramp stretched,
+when the wave needs it (``periwave_ros.core.feasibility.Adapter``); each is logged once.
 """
 
 import math
@@ -18,8 +20,8 @@ import time
 from typing import Optional
 
 from periwave_ros.core import config
-from periwave_ros.core.feasibility import check_slew
-from periwave_ros.core.gait import GaitGenerator
+from periwave_ros.core.feasibility import RAMP_LONGEST_S, SLEW_LONGEST_S
+from periwave_ros.core.gait import GaitGenerator, SlewLimits, SlewPlan
 from periwave_ros.core.kinematics import pose_names
 from periwave_ros.core.params import ParamError
 from periwave_ros.qos import LATCHED
@@ -31,7 +33,14 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-PHASE_NAMES = ['wave_phase', 'cycle_index', 'envelope']
+# the first three are read by position (bringup) and by name (analysis): new ones go after them
+PHASE_NAMES = ['wave_phase', 'cycle_index', 'envelope', 'ramp_duration', 'slew_duration',
+               'slew_fraction']
+# how each slewing parameter is named and shown in the log: (snapshot name, unit, factor)
+SLEW_SHOWN = (('a_vert', 'a_vert_deg', 'deg/s', 180.0 / math.pi),
+              ('delta_l', 'delta_l', 'mm/s', 1000.0), ('phi', 'phi', 'rad/s', 1.0),
+              ('k', 'k', '1/s', 1.0), ('l_ext', 'l_ext', 'mm/s', 1000.0),
+              ('frequency', 'frequency', 'Hz/s', 1.0))
 # bridge states in which the servos do not follow the command (msg_docs/bridge_state.md):
 # not up yet (starting), torque off (ready), or holding after a fault, an e-stop or a lost port
 BRIDGE_FAULT_STATES = ('starting', 'ready', 'fault', 'estop', 'port_lost')
@@ -63,7 +72,10 @@ class GaitGeneratorNode(Node):
         p = self._params.values
         self._gen = GaitGenerator(
             target=config.wave_params(p), limits=config.slew_limits(p), ramp_time=p.ramp_time,
-            cycles=p.cycles, apply_at_cycle_boundary=p.apply_at_cycle_boundary)
+            cycles=p.cycles, apply_at_cycle_boundary=p.apply_at_cycle_boundary,
+            adapt=config.adapter(p))
+        self._logged_slew: Optional[SlewPlan] = None  # the adaptations already logged
+        self._logged_ramp = (None, None)
         pitch_names, length_names = pose_names(p.num_joints)
         self._names = pitch_names + length_names  # head first, pitches then lengths
         self._targets_pub = self.create_publisher(JointState, 'joint_targets', 10)
@@ -127,23 +139,35 @@ class GaitGeneratorNode(Node):
     # -- parameters ------------------------------------------------------------------------
     def _check_transition(self, candidate) -> None:
         """
-        Refuse a change whose slew from the wave now played passes an infeasible wave.
+        Refuse a change whose way from the wave now played breaks a bound at any speed.
 
-        A stop (or a start, or a resume) may come at any time, so the ramp of ``ramp_time``
-        is checked on the wave now played and on every wave on the way as well. At rest
-        nothing is played: ``~/start`` ramps the asked-for wave in directly, so only that
-        ramp is checked.
+        The end is checked by the table (a wave that breaks a bound, or needs a ramp longer
+        than ramp_time may be, is refused there). On the way, the generator slows the slew
+        until every pulley keeps within its bound, and a stop waits for no slew: what is left
+        to refuse is a pose out of bounds on the way, a wave on the way too fast by itself, or
+        a slew that would have to last longer than ``SLEW_LONGEST_S``. At rest nothing is
+        played: ``~/start`` ramps the asked-for wave in directly.
         """
         if self._gen.at_rest:
-            config.check_ramp_time(candidate, config.wave_params(candidate), 'the wave to start')
             return
-        config.check_ramp_time(candidate, self._gen.effective, 'the wave now played')
-        violations = check_slew(self._gen.effective, config.wave_params(candidate),
-                                config.slew_limits(candidate), config.geometry(candidate),
-                                config.robot_limits(candidate), ramp_time=candidate.ramp_time)
-        if violations:
+        plan = config.adapter(candidate).plan(self._gen.effective, config.wave_params(candidate),
+                                              config.slew_limits(candidate))
+        if plan.violations:
             raise ParamError('the slew', 'from the wave now played to the one asked for',
-                             f'would break a bound on the way: {violations[0]}')
+                             f'would break a bound on the way: {plan.violations[0]}')
+        if plan.ramp_too_long:
+            raise ParamError('the slew', 'from the wave now played to the one asked for',
+                             f'passes a wave too close to max_pulley_speed = '
+                             f'{candidate.max_pulley_speed:.4g} rad/s: a stop there would '
+                             f'need a ramp over {RAMP_LONGEST_S:g} s')
+        if plan.too_long:
+            raise ParamError('the slew', 'from the wave now played to the one asked for',
+                             f'would have to last {plan.slew.duration:.4g} s to keep every '
+                             f'pulley within max_pulley_speed = '
+                             f'{candidate.max_pulley_speed:.4g} rad/s, longer than '
+                             f'{SLEW_LONGEST_S:g} s; ask for a nearer wave first')
+        # the ramp of the wave asked for, worked out now rather than when a stop comes
+        config.adapter(candidate).ramp(config.wave_params(candidate), candidate.ramp_time)
 
     def _on_params(self, old, new, changed) -> None:
         gen = self._gen
@@ -154,6 +178,31 @@ class GaitGeneratorNode(Node):
         gen.set_target(config.wave_params(new))
         self.get_logger().info('parameters changed: ' + ', '.join(
             f'{name}: {old[name]!r} -> {new[name]!r}' for name in sorted(changed)))
+        self._log_adaptations()
+
+    def _log_adaptations(self) -> None:
+        """Log, once each, a slew slowed and a ramp stretched beyond ramp_time."""
+        gen, bound = self._gen, self._params.values.max_pulley_speed
+        plan = gen.slew
+        if plan is not None and plan is not self._logged_slew and plan.fraction < 1.0:
+            self.get_logger().info(
+                f'live change slowed to keep every pulley within max_pulley_speed = '
+                f'{bound:.4g} rad/s: the slew takes {plan.duration:.3g} s instead of '
+                f'{plan.fastest:.3g} s, at {100.0 * plan.fraction:.3g} % of the rate limits '
+                f'({slew_rates_text(plan.rates, gen.effective, gen.target)})')
+        self._logged_slew = plan
+        state = gen.state
+        ramp = (state.ramp_duration, state.running)
+        if (state.ramp_duration > gen.ramp_time and gen.ramping
+                and ramp != self._logged_ramp):
+            self.get_logger().info(
+                f'{"ramping in" if state.running else "ramping out"} over '
+                f'{state.ramp_duration:.3g} s, longer than ramp_time = {gen.ramp_time:g} s: '
+                f'this wave needs it to keep every pulley within max_pulley_speed = '
+                f'{bound:.4g} rad/s')
+            self._logged_ramp = ramp
+        elif not gen.ramping:
+            self._logged_ramp = (None, None)
 
     # -- services --------------------------------------------------------------------------
     def _on_start(self, request, response):
@@ -167,7 +216,10 @@ class GaitGeneratorNode(Node):
         response.success = self._gen.start()
         response.message = ('resuming the paused wave' if was_paused
                             else 'ramping in' if response.success else 'already running')
+        if response.success and not was_paused:
+            response.message += f' over {self._gen.state.ramp_duration:.3g} s'
         self.get_logger().info(f'~/start: {response.message}')
+        self._log_adaptations()
         self._publish_state()
         return response
 
@@ -256,9 +308,11 @@ class GaitGeneratorNode(Node):
 
     def _on_stop(self, request, response):
         response.success = self._gen.stop()
-        response.message = ('ramping out to the neutral pose' if response.success
+        response.message = (f'ramping out to the neutral pose over '
+                            f'{self._gen.state.ramp_duration:.3g} s' if response.success
                             else 'already stopping or stopped')
         self.get_logger().info(f'~/stop: {response.message}')
+        self._log_adaptations()
         self._publish_state()
         return response
 
@@ -281,9 +335,11 @@ class GaitGeneratorNode(Node):
         phase.header.stamp = stamp
         phase.name = PHASE_NAMES
         phase.position = [math.fmod(state.theta, 2 * math.pi), float(state.cycle_index),
-                          state.envelope]
-        phase.velocity = [2 * math.pi * self._gen.effective.frequency, 0.0, 0.0]
+                          state.envelope, state.ramp_duration, state.slew_duration,
+                          state.slew_fraction]
+        phase.velocity = [2 * math.pi * self._gen.effective.frequency] + [0.0] * 5
         self._phase_pub.publish(phase)
+        self._log_adaptations()
         self._publish_state()
 
     def _publish_state(self) -> None:
@@ -305,6 +361,15 @@ class GaitGeneratorNode(Node):
     def generator(self) -> GaitGenerator:
         """Give in-process tools such as bringup the pure generator."""
         return self._gen
+
+
+def slew_rates_text(rates: SlewLimits, current, target) -> str:
+    """Name the rate each moving parameter slews at, for the log."""
+    parts = []
+    for field, name, unit, factor in SLEW_SHOWN:
+        if getattr(current, field) != getattr(target, field):
+            parts.append(f'{name} at {getattr(rates, field) * factor:.3g} {unit}')
+    return ', '.join(parts) or 'no parameter left to move'
 
 
 def main(args=None):

@@ -12,9 +12,9 @@ import numpy as np
 from periwave_ros.core import config
 from periwave_ros.core import params as P
 from periwave_ros.core.cables import cord_lengths, JointGeometry
-from periwave_ros.core.feasibility import check_ramp, check_wave, RobotLimits
-from periwave_ros.core.feasibility import shortest_ramp_time
-from periwave_ros.core.gait import evaluate, GaitGenerator, WaveParams
+from periwave_ros.core.feasibility import Adapter, check_ramp, check_wave, plan_slew
+from periwave_ros.core.feasibility import ramp_duration, RobotLimits, shortest_ramp_time
+from periwave_ros.core.gait import evaluate, GaitGenerator, slew_time, WaveParams
 import pytest
 
 PAPER_WAVE = WaveParams(a_vert=math.radians(35), delta_l=0.01, phi=3 * math.pi / 2, k=1.0,
@@ -201,16 +201,16 @@ def test_paper_phase_sweep_feasible(phi_eighths):
 BRISK = replace(PAPER_WAVE, frequency=0.15)
 
 
-def peak_pulley_speed_of_stops(wave, ramp_time, stops=12):
+def peak_pulley_speed_of_stops(wave, ramp_time, adapt=None, stops=12):
     """Play the generator, stop it at ``stops`` phases of a cycle: fastest pulley [rad/s]."""
     fastest = 0.0
     for index in range(stops):
         gen = GaitGenerator(target=wave, limits=config.slew_limits(config.GAIT_TABLE.defaults()),
-                            ramp_time=ramp_time)
+                            ramp_time=ramp_time, adapt=adapt)
         gen.start()
-        walk = run(gen, ramp_time + index / stops / wave.frequency)
+        walk = run(gen, gen.state.ramp_duration + index / stops / wave.frequency)
         gen.stop()
-        out = run(gen, ramp_time + DT)
+        out = run(gen, gen.state.ramp_duration + DT)
         cords = np.array([cords_of(s) for s in walk + out])
         fastest = max(fastest, float(np.max(np.abs(np.diff(cords, axis=0)))) / DT
                       / LIMITS.pulley_radius)
@@ -248,20 +248,195 @@ def test_the_ramp_check_matches_what_the_generator_plays():
 
 
 @pytest.mark.parametrize('changes, fragment', [
-    ({'ramp_time': 0.1}, 'ramp_time = 0.1: too short for the wave asked for: pulley speed'),
-    ({'ramp_time': 1.0}, 'needs ramp_time >= 1.04 s'),
-    ({'a_vert_deg': 80.0, 'ramp_time': 1.5}, 'needs ramp_time >= 1.65 s'),
-    ({'a_vert_deg': 80.0}, None),          # ramp_time 2 s is enough
+    ({'ramp_time': 0.1}, None),            # ramp_time is a minimum: the ramps stretch
+    ({'ramp_time': 1.0}, None),
+    ({'a_vert_deg': 80.0, 'ramp_time': 0.1}, None),
+    ({'a_vert_deg': 80.0}, None),
+    # a wave within max_pulley_speed by a hair would need a ramp of minutes: refused
+    ({'a_vert_deg': 50.0, 'frequency': 0.15, 'phi': 'at the bound'},
+     'phi=0.114 rad, a_vert_deg=50, delta_l=0.01 m, l_ext=0.015 m, k=1, frequency=0.15 Hz) '
+     'is too close to max_pulley_speed = 4.775 rad/s: a start/stop ramp on it would have to '
+     'last '),
 ])
-def test_ramp_time_is_bounded_by_the_wave(changes, fragment):
+def test_ramp_time_is_a_minimum_and_only_a_wave_at_the_bound_is_refused(changes, fragment):
     table = config.GAIT_TABLE
+    if changes.get('phi') == 'at the bound':
+        changes = dict(changes, phi=phi_at_the_bound(changes))
     if fragment is None:
         table.candidate(table.defaults(), changes)
         return
     with pytest.raises(P.ParamError) as info:
         table.candidate(table.defaults(), changes)
     assert fragment in str(info.value)
-    assert 'max_pulley_speed = 4.775 rad/s' in str(info.value)
+    assert 'longer than the longest ramp_time 60 s' in str(info.value)
+
+
+def phi_at_the_bound(changes):
+    """Return the largest phi in [0, pi/16] whose wave check_wave still finds feasible."""
+    values = config.GAIT_TABLE.defaults().replace(**dict(changes, phi=0.0))
+    wave, limits = config.wave_params(values), config.robot_limits(values)
+    low, high = 0.0, math.pi / 16  # 0 is feasible at 50 deg and 0.15 Hz, pi/16 is not
+    for _ in range(60):
+        mid = 0.5 * (low + high)
+        if check_wave(replace(wave, phi=mid), JointGeometry(), limits):
+            high = mid
+        else:
+            low = mid
+    return low
+
+
+# -- the generator sets its own speeds (issue 21, item 3) ---------------------------------------
+ADAPTER = Adapter(JointGeometry(), LIMITS)
+
+
+@pytest.mark.parametrize('wave, ramp_time, duration', [
+    (BRISK, 0.5, 1.14),                    # needs 1.12 s: + 2 %, rounded up to 10 ms
+    (BRISK, 1.0, 1.14),
+    (BRISK, 1.2, 1.2),                     # long enough: ramp_time itself
+    (BRISK, 3.0, 3.0),
+    (replace(BRISK, phi=math.pi), 1.5, 1.91),
+    (replace(BRISK, phi=math.pi), 2.0, 2.0),
+    (replace(BRISK, phi=math.pi, a_vert=math.radians(40)), 2.0, 2.17),
+    (replace(BRISK, a_vert=0.0, delta_l=0.0), 0.1, 0.1),   # nothing moves
+    (replace(BRISK, a_vert=math.radians(80)), 2.0, 60.0),  # too fast by itself: the longest
+])
+def test_a_ramp_lasts_ramp_time_or_what_the_wave_needs(wave, ramp_time, duration):
+    assert ramp_duration(wave, ramp_time, JointGeometry(), LIMITS) == pytest.approx(duration)
+
+
+@pytest.mark.parametrize('wave, ramp_time', [
+    (BRISK, 0.3),
+    (replace(BRISK, phi=math.pi, a_vert=math.radians(40)), 2.0),
+])
+def test_a_stretched_ramp_keeps_every_pulley_within_its_bound(wave, ramp_time):
+    # the same stops with the ramp_time asked for pass the bound: the check can fail
+    assert peak_pulley_speed_of_stops(wave, ramp_time) > LIMITS.pulley_speed_max
+    assert peak_pulley_speed_of_stops(wave, ramp_time, ADAPTER) <= LIMITS.pulley_speed_max
+
+
+def play(gen, seconds, every=None):
+    """Step ``gen``; return the samples (calling ``every(gen, index)`` before each step)."""
+    out = []
+    for index in range(int(round(seconds / DT))):
+        if every is not None:
+            every(gen, index)
+        out.append(gen.step(DT))
+    return out
+
+
+def peak_pulley_speed(samples):
+    """Fastest pulley [rad/s] over consecutive samples (finite differences of the cords)."""
+    cords = np.array([cords_of(s) for s in samples])
+    return float(np.max(np.abs(np.diff(cords, axis=0)))) / DT / LIMITS.pulley_radius
+
+
+BRISK_PI = replace(BRISK, phi=math.pi, a_vert=math.radians(40))
+
+
+@pytest.mark.parametrize('start, change, slowed, full_rate_passes', [
+    # ends feasible; at full rate the slew of phi adds speed on the way: slowed to ~0.78
+    (BRISK, {'phi': 0.0}, True, True),
+    # slowed near the end, close to the bound (at full rate only some phases pass it there)
+    (BRISK, {'a_vert': math.radians(60)}, True, False),
+    (replace(BRISK, phi=math.pi), {'k': -1.0}, True, True),
+    (replace(BRISK, phi=math.pi), {'l_ext': 0.02}, True, True),
+    (BRISK, {'phi': math.pi}, False, False),
+    (BRISK, {'a_vert': math.radians(20)}, False, False),
+    (BRISK, {'frequency': 0.17}, False, False),
+    (BRISK_PI, {'delta_l': 0.0}, False, False),     # the issue's pitch-only change
+])
+def test_a_slew_is_slowed_until_its_way_keeps_every_pulley_within_its_bound(
+        start, change, slowed, full_rate_passes):
+    limits = config.slew_limits(config.GAIT_TABLE.defaults())
+    target = replace(start, **change)
+    plan = plan_slew(start, target, limits, JointGeometry(), LIMITS)
+    assert plan.violations == [] and not plan.too_long
+    assert (plan.slew.fraction < 1.0) == slowed
+    assert plan.slew.duration == pytest.approx(plan.slew.fastest / plan.slew.fraction)
+    for name in ('a_vert', 'delta_l', 'phi', 'k', 'l_ext', 'frequency'):  # never faster
+        assert getattr(plan.slew.rates, name) <= getattr(limits, name)
+    # played by the generator at steady state, the pulleys keep within their bound; played at
+    # the full rates instead they pass it (the plan covers every phase the change may come at,
+    # one run meets only some)
+    speeds = []
+    for adapt in (ADAPTER, None):
+        gen = GaitGenerator(target=start, limits=limits, ramp_time=3.0, adapt=adapt)
+        gen.start()
+        play(gen, 3.0)
+        steady = play(gen, 1.0)[-1:]
+        gen.set_target(target)
+        speeds.append(peak_pulley_speed(steady + play(gen, plan.slew.duration + 0.5)))
+        assert gen.effective == target  # it arrived
+    assert speeds[0] <= LIMITS.pulley_speed_max
+    assert (speeds[1] > LIMITS.pulley_speed_max) == full_rate_passes, speeds
+
+
+@pytest.mark.parametrize('start, target, slew, fragment', [
+    # a length out of the joint's travel while delta_l arrives before l_ext: at any speed
+    (replace(BRISK, l_ext=0.03, delta_l=0.0), replace(BRISK, l_ext=0.02, delta_l=0.015),
+     {'delta_l': 0.015}, 'joint length 0.04 m at joint 3 on the way exceeds joint_length_max'),
+    # phi 0 and pi/4 are feasible at 50 deg, the phases between are too fast by themselves
+    (replace(BRISK, a_vert=math.radians(50), phi=0.0),
+     replace(BRISK, a_vert=math.radians(50), phi=math.pi / 4), {},
+     'pulley speed 4.808 rad/s at joint 2 upper cord on the way exceeds max_pulley_speed'),
+])
+def test_what_no_slower_slew_can_fix_is_a_violation(start, target, slew, fragment):
+    limits = replace(config.slew_limits(config.GAIT_TABLE.defaults()), **slew)
+    assert check_wave(start, JointGeometry(), LIMITS) == []
+    assert check_wave(target, JointGeometry(), LIMITS) == []
+    plan = plan_slew(start, target, limits, JointGeometry(), LIMITS)
+    assert fragment in str(plan.violations[0]), [str(v) for v in plan.violations]
+
+
+def test_a_slew_to_a_wave_at_the_bound_would_take_too_long():
+    values = config.GAIT_TABLE.defaults().replace(a_vert_deg=50.0, frequency=0.15, phi=0.0)
+    wave = config.wave_params(values)
+    target = replace(wave, phi=phi_at_the_bound({'a_vert_deg': 50.0, 'frequency': 0.15}))
+    plan = plan_slew(wave, target, config.slew_limits(values), JointGeometry(),
+                     config.robot_limits(values))
+    assert plan.too_long and plan.violations == []
+
+
+def test_a_stop_during_a_slew_holds_the_wave_while_it_ramps_out():
+    # the issue's case: phi = pi, 40 deg, ramp_time 3 s; delta_l -> 0, then a stop mid-slew
+    limits = config.slew_limits(config.GAIT_TABLE.defaults())
+    gen = GaitGenerator(target=BRISK_PI, limits=limits, ramp_time=3.0, adapt=ADAPTER)
+    gen.start()
+    walk = play(gen, 4.0)
+    gen.set_target(replace(BRISK_PI, delta_l=0.0))
+    walk += play(gen, 0.5)
+    frozen = gen.effective
+    assert 0.0 < frozen.delta_l < 0.01
+    gen.stop()
+    assert gen.state.ramp_duration == 3.0
+    out = []
+    for _ in range(int(round(3.0 / DT))):
+        out.append(gen.step(DT))
+        if gen.state.envelope > 0.0:
+            assert gen.effective == frozen  # the slew waits for the ramp
+    rest = play(gen, 2.0)
+    assert gen.at_rest and gen.effective.delta_l == 0.0  # and goes on at rest
+    assert peak_pulley_speed(walk + out + rest) <= LIMITS.pulley_speed_max
+
+
+def test_a_change_during_a_slew_is_taken_from_where_the_gait_is():
+    limits = config.slew_limits(config.GAIT_TABLE.defaults())
+    gen = GaitGenerator(target=BRISK_PI, limits=limits, ramp_time=3.0, adapt=ADAPTER)
+    gen.start()
+    walk = play(gen, 4.0)
+    gen.set_target(replace(BRISK_PI, delta_l=0.0))
+    walk += play(gen, 0.5)
+    here = gen.effective
+    second = replace(BRISK_PI, delta_l=0.0, a_vert=math.radians(30))
+    gen.set_target(second)
+    assert gen.slew == ADAPTER.slew(here, second, limits)
+    assert gen.slew.fastest == pytest.approx(slew_time(here, second, limits))
+    assert gen.state.slew_duration == gen.slew.duration
+    walk += play(gen, gen.slew.duration + 0.1)
+    assert gen.effective == second and gen.slew is None and gen.state.slew_duration == 0.0
+    gen.stop()
+    walk += play(gen, 3.5)
+    assert peak_pulley_speed(walk) <= LIMITS.pulley_speed_max
 
 
 # -- parameter specs -------------------------------------------------------------------------
@@ -353,22 +528,6 @@ def test_stop_from_pause_ramps_out_to_neutral():
 
 def test_pause_at_rest_is_refused():
     assert not make_generator().pause()
-
-
-@pytest.mark.parametrize('change,refused', [
-    ({'phi': 0.0}, True),                   # ends feasible; the slew adds speed on the way
-    ({'phi': math.pi}, False),
-    ({'a_vert': math.radians(60)}, True),   # the end itself is too fast at 0.15 Hz
-    ({'a_vert': math.radians(20)}, False),
-    ({'frequency': 0.17}, False),
-])
-def test_check_slew_follows_the_path_the_generator_plays(change, refused):
-    from periwave_ros.core.feasibility import check_slew
-    p = config.GAIT_TABLE.defaults()
-    start = replace(PAPER_WAVE, frequency=0.15)
-    found = check_slew(start, replace(start, **change), config.slew_limits(p),
-                       JointGeometry(), LIMITS)
-    assert bool(found) == refused, [str(v) for v in found]
 
 
 def test_snapshot_is_a_typed_dataclass_with_a_field_per_spec():

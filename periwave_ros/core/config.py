@@ -12,8 +12,8 @@ from typing import List, Tuple
 from periwave_ros.core import params as P
 from periwave_ros.core.cables import CORD_MODELS, JointGeometry, MotorMapping, PAPER_D
 from periwave_ros.core.cables import PAPER_L_C, PAPER_MODEL, PAPER_PULLEY_RADIUS
-from periwave_ros.core.feasibility import check_ramp, check_wave, NO_LOAD_SPEED_11V1
-from periwave_ros.core.feasibility import RobotLimits, shortest_ramp_time
+from periwave_ros.core.feasibility import Adapter, check_wave, NO_LOAD_SPEED_11V1
+from periwave_ros.core.feasibility import needed_ramp, RAMP_LONGEST_S, RobotLimits
 from periwave_ros.core.gait import SlewLimits, WaveParams
 
 # The paper fixes "omega = 1/2pi". Read literally (omega in rad/s) that is
@@ -23,6 +23,9 @@ NUM_JOINTS = 4
 # Not given in the paper. With l_ext = 15 mm and delta_l = 10 mm every gait the paper ran
 # (A_vert 10-80 deg at phi = 3pi/2, the phi sweep at 35 deg) stays clear of the fold of Eq. 3.
 L_EXT_DEFAULT = 0.015
+
+# how the *_rate_max descriptions end: the slew of a live change is slowed when its way needs it
+SLOWER = '; a change whose way needs it slews slower.'
 
 GEOMETRY_SPECS = (
     P.ParamSpec('geometry_d', P.FLOAT, PAPER_D,
@@ -81,20 +84,24 @@ GAIT_SPECS = (
     P.ParamSpec('apply_at_cycle_boundary', P.BOOL, False,
                 'Hold live wave changes until the current cycle completes, then slew to them.'),
     P.ParamSpec('ramp_time', P.FLOAT, 2.0,
-                'Duration of the smooth start (neutral to full wave) and stop ramps.', 's',
-                minimum=0.1, maximum=60.0),
-    P.ParamSpec('phi_rate_max', P.FLOAT, 0.5, 'Fastest live change of phi.', 'rad/s',
+                'Shortest duration of the smooth start (neutral to full wave) and stop ramps, '
+                'and of the speed-up after a pause. A start or stop ramp lasts longer when the '
+                'wave needs it to keep every pulley within max_pulley_speed (logged once, and '
+                'ramp_duration on gait_phase).', 's', minimum=0.1, maximum=RAMP_LONGEST_S),
+    P.ParamSpec('phi_rate_max', P.FLOAT, 0.5, 'Fastest live change of phi' + SLOWER, 'rad/s',
                 minimum=1e-3, maximum=10.0),
-    P.ParamSpec('a_vert_rate_max_deg', P.FLOAT, 10.0, 'Fastest live change of a_vert_deg.',
-                'deg/s', minimum=1e-3, maximum=180.0),
-    P.ParamSpec('delta_l_rate_max', P.FLOAT, 0.005, 'Fastest live change of delta_l.', 'm/s',
-                minimum=1e-5, maximum=0.1),
-    P.ParamSpec('l_ext_rate_max', P.FLOAT, 0.005, 'Fastest live change of l_ext.', 'm/s',
-                minimum=1e-5, maximum=0.1),
-    P.ParamSpec('k_rate_max', P.FLOAT, 0.1, 'Fastest live change of k.', '1/s',
+    P.ParamSpec('a_vert_rate_max_deg', P.FLOAT, 10.0,
+                'Fastest live change of a_vert_deg' + SLOWER, 'deg/s',
+                minimum=1e-3, maximum=180.0),
+    P.ParamSpec('delta_l_rate_max', P.FLOAT, 0.005, 'Fastest live change of delta_l' + SLOWER,
+                'm/s', minimum=1e-5, maximum=0.1),
+    P.ParamSpec('l_ext_rate_max', P.FLOAT, 0.005, 'Fastest live change of l_ext' + SLOWER,
+                'm/s', minimum=1e-5, maximum=0.1),
+    P.ParamSpec('k_rate_max', P.FLOAT, 0.1, 'Fastest live change of k' + SLOWER, '1/s',
                 minimum=1e-4, maximum=10.0),
-    P.ParamSpec('frequency_rate_max', P.FLOAT, 0.05, 'Fastest live change of frequency.',
-                'Hz/s', minimum=1e-4, maximum=10.0),
+    P.ParamSpec('frequency_rate_max', P.FLOAT, 0.05,
+                'Fastest live change of frequency' + SLOWER, 'Hz/s',
+                minimum=1e-4, maximum=10.0),
     P.ParamSpec('duplicate_check_time', P.FLOAT, 1.0,
                 'At start-up, how long to look for another gait (a node of the same name, or a '
                 'joint_targets publisher) before publishing; one found refuses the start-up. '
@@ -154,21 +161,25 @@ def _gait_cross_check(values: P.ParamValues) -> None:
     if violations:
         raise P.ParamError('the wave', _wave_text(values),
                            'would break a bound: ' + '; '.join(str(v) for v in violations[:3]))
-    check_ramp_time(values, wave_params(values), 'the wave asked for')
+    check_ramp_need(values, wave_params(values))
 
 
-def check_ramp_time(values: P.ParamValues, wave: WaveParams, which: str) -> None:
-    """Refuse a ramp_time whose start, stop or resume ramp on ``wave`` breaks a bound."""
-    found = check_ramp(wave, values.ramp_time, geometry(values), robot_limits(values))
-    if not found:
+def check_ramp_need(values: P.ParamValues, wave: WaveParams) -> None:
+    """
+    Refuse a wave whose start or stop ramp would have to last longer than ramp_time may.
+
+    A ramp shorter than the wave needs is stretched (``ramp_time`` is a minimum); only a wave
+    so close to max_pulley_speed that it needs a ramp over ``RAMP_LONGEST_S`` is refused.
+    """
+    shortest = needed_ramp(wave, geometry(values), robot_limits(values))
+    if shortest <= RAMP_LONGEST_S:
         return
-    shortest = shortest_ramp_time(wave, geometry(values), robot_limits(values))
-    if all(v.parameter == 'max_pulley_speed' for v in found) and math.isfinite(shortest):
-        hint = f'; {which} needs ramp_time >= {math.ceil(shortest * 100.0) / 100.0:g} s'
-    else:
-        hint = ''
-    raise P.ParamError('ramp_time', values.ramp_time,
-                       f'too short for {which}: {found[0]}{hint}')
+    need = (f'{math.ceil(shortest * 100.0) / 100.0:g} s' if math.isfinite(shortest)
+            else 'forever')
+    raise P.ParamError('the wave', _wave_text(values),
+                       f'is too close to max_pulley_speed = {values.max_pulley_speed:.4g} rad/s: '
+                       f'a start/stop ramp on it would have to last {need}, longer than the '
+                       f'longest ramp_time {RAMP_LONGEST_S:g} s')
 
 
 def _wave_text(values: P.ParamValues) -> str:
@@ -225,6 +236,11 @@ def slew_limits(values: P.ParamValues) -> SlewLimits:
                       delta_l=values.delta_l_rate_max, phi=values.phi_rate_max,
                       k=values.k_rate_max, l_ext=values.l_ext_rate_max,
                       frequency=values.frequency_rate_max)
+
+
+def adapter(values: P.ParamValues) -> Adapter:
+    """Build the generator's planner of its own slew and ramp speeds from a snapshot."""
+    return Adapter(geometry(values), robot_limits(values))
 
 
 def robot_limits(values: P.ParamValues) -> RobotLimits:

@@ -11,11 +11,18 @@ so a frequency change bends the wave instead of making it jump. Every other live
 (amplitude, delta_l, phi, k, l_ext) moves the effective value toward the requested one at a
 bounded rate, and the whole wave is scaled by a smooth start/stop envelope, so no commanded
 pitch, length or cord length ever steps.
+
+The generator adapts its own speeds to the robot (an ``adapt`` planner, see
+:class:`periwave_ros.core.feasibility.Adapter`): a live change slews at the fastest fraction of
+the ``*_rate_max`` that keeps every pulley within its bound along the whole way, and a start or
+stop ramp lasts ``ramp_time`` or longer when the wave needs it. A slew waits while a ramp or a
+resume is under way (the wave a ramp plays does not change under it), and goes on at rest and
+at full amplitude.
 """
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 import math
-from typing import Optional, Tuple
+from typing import Any, Optional, Tuple
 
 import numpy as np
 
@@ -103,6 +110,35 @@ class SlewLimits:
     frequency: float   # [Hz/s]
 
 
+def scaled_limits(limits: SlewLimits, fraction: float) -> SlewLimits:
+    """Return every rate of ``limits`` times ``fraction``."""
+    return SlewLimits(**{f.name: getattr(limits, f.name) * fraction for f in fields(limits)})
+
+
+@dataclass(frozen=True)
+class SlewPlan:
+    """How a live change is played: the rates it slews at and how long it takes."""
+
+    rates: SlewLimits       # each parameter's rate [unit/s], at most its *_rate_max
+    duration: float         # from where the gait is to the wave asked for, at these rates [s]
+    fastest: float          # the same at the *_rate_max themselves [s]
+
+    @property
+    def fraction(self) -> float:
+        """Return the fraction of the ``*_rate_max`` the slew runs at (1: not slowed)."""
+        return self.fastest / self.duration if self.duration > 0.0 else 1.0
+
+
+def slew_time(current: WaveParams, target: WaveParams, limits: SlewLimits) -> float:
+    """Return how long the slowest parameter of a live change takes to arrive [s]."""
+    phi = abs(nearest_phase(current.phi, target.phi) - current.phi)
+    return max(abs(target.a_vert - current.a_vert) / limits.a_vert,
+               abs(target.delta_l - current.delta_l) / limits.delta_l, phi / limits.phi,
+               abs(target.k - current.k) / limits.k,
+               abs(target.l_ext - current.l_ext) / limits.l_ext,
+               abs(target.frequency - current.frequency) / limits.frequency)
+
+
 def _step_toward(current: float, target: float, max_step: float) -> float:
     if abs(target - current) <= max_step:
         return target
@@ -157,6 +193,9 @@ class GaitState:
     running: bool = False       # wave requested (ramping in or at full amplitude)
     finished_cycles: bool = False
     paused: bool = False        # frozen where it is: phase, envelope and slews all hold
+    ramp_duration: float = 0.0  # the start/stop ramp under way or last begun [s]; 0: none yet
+    slew_duration: float = 0.0  # the live change under way, start to arrival [s]; 0: none
+    slew_fraction: float = 1.0  # fraction of the *_rate_max that change slews at
 
 
 @dataclass
@@ -165,24 +204,34 @@ class GaitGenerator:
     Phase-continuous, rate-limited gait generator (pure; the node only drives it).
 
     ``target`` is what the parameters ask for; ``effective`` is what is being played, moved
-    toward ``target`` by at most ``limits`` per second. With ``apply_at_cycle_boundary``,
-    a new target is taken over only when the wave completes a cycle.
+    toward ``target`` by at most ``limits`` per second (slower when ``adapt`` finds the way
+    needs it). With ``apply_at_cycle_boundary``, a new target is taken over only when the wave
+    completes a cycle. ``ramp_time`` is the shortest start/stop ramp; ``adapt`` stretches one
+    when the wave needs longer. ``adapt`` (``slew(current, target, limits)`` -> SlewPlan,
+    ``ramp(wave, ramp_time)`` -> seconds; :class:`periwave_ros.core.feasibility.Adapter`, as
+    the node passes it) plans both for the robot's bounds; without one every slew runs at
+    ``limits`` and every ramp lasts ``ramp_time``.
     """
 
     target: WaveParams
     limits: SlewLimits
-    ramp_time: float = 2.0          # start/stop envelope duration [s]
+    ramp_time: float = 2.0          # shortest start/stop ramp [s]
     cycles: int = 0                 # cycles to run after start; 0 = until stopped
     apply_at_cycle_boundary: bool = False
     effective: WaveParams = None
+    adapt: Any = None
     state: GaitState = field(default_factory=GaitState)
     _pending: Optional[WaveParams] = None
     _ramp_s: float = 0.0            # envelope progress in [0, 1] (linear; envelope is smooth)
     _speed_s: float = 1.0           # phase-speed progress after a pause, in [0, 1]
+    _slew: Optional[SlewPlan] = None
+    _ramp_duration: float = 0.0     # the ramp under way [s]
 
     def __post_init__(self):
         if self.effective is None:
             self.effective = self.target
+        self._ramp_duration = self.ramp_time
+        self._plan_slew()
 
     # -- commands ------------------------------------------------------------------------
     def set_target(self, params: WaveParams) -> None:
@@ -194,6 +243,7 @@ class GaitGenerator:
         else:
             self.target = params
             self._pending = None
+            self._plan_slew()
 
     def start(self) -> bool:
         """Ramp in from the neutral pose (or reverse a ramp-out); False if already running."""
@@ -208,8 +258,10 @@ class GaitGenerator:
             if self._pending is not None:
                 self.target, self._pending = self._pending, None
             self.effective = self.target
+            self._plan_slew()
         self.state.running = True
         self.state.finished_cycles = False
+        self._begin_ramp()
         return True
 
     def stop(self) -> bool:
@@ -220,6 +272,7 @@ class GaitGenerator:
         elif not self.state.running:
             return False
         self.state.running = False
+        self._begin_ramp()
         return True
 
     def pause(self) -> bool:
@@ -240,6 +293,40 @@ class GaitGenerator:
         """Tell whether the pose is neutral and nothing is running."""
         return not self.state.running and self.state.envelope == 0.0
 
+    @property
+    def slew(self) -> Optional[SlewPlan]:
+        """Return the plan of the live change under way (None: none)."""
+        return self._slew
+
+    @property
+    def ramping(self) -> bool:
+        """Tell whether the envelope is ramping in or out (or about to, this step)."""
+        return ((self.state.running and self._ramp_s < 1.0)
+                or (not self.state.running and self._ramp_s > 0.0))
+
+    # -- adaptation ----------------------------------------------------------------------
+    def _plan_slew(self) -> None:
+        """Plan the slew from where the gait is to ``target`` (the way the adapter allows)."""
+        if self.effective == self.target:
+            self._slew = None
+        elif self.adapt is None:
+            fastest = slew_time(self.effective, self.target, self.limits)
+            self._slew = SlewPlan(self.limits, fastest, fastest)
+        else:
+            self._slew = self.adapt.slew(self.effective, self.target, self.limits)
+        self.state.slew_duration = self._slew.duration if self._slew else 0.0
+        self.state.slew_fraction = self._slew.fraction if self._slew else 1.0
+
+    def _begin_ramp(self) -> None:
+        """Fix the duration of the ramp that begins now, on the wave now played."""
+        if self.ramp_time <= 0.0:
+            self._ramp_duration = 0.0
+        elif self.adapt is None:
+            self._ramp_duration = self.ramp_time
+        else:
+            self._ramp_duration = self.adapt.ramp(self.effective, self.ramp_time)
+        self.state.ramp_duration = self._ramp_duration
+
     # -- time step -----------------------------------------------------------------------
     def step(self, dt: float) -> GaitSample:
         """Advance by ``dt`` seconds and return the sample for the new instant."""
@@ -249,7 +336,12 @@ class GaitGenerator:
             return evaluate(self.effective, self.state.theta, envelope=self.state.envelope,
                             theta_dot=0.0)
         eff = self.effective
-        new, rates = slew_step(eff, self.target, self.limits, dt)
+        # a slew waits while the envelope ramps or the phase speeds up after a pause: the
+        # ramp's duration was chosen for the wave it began on
+        if self._slew is None or self.ramping or self._speed_s < 1.0:
+            new, rates = eff, None
+        else:
+            new, rates = slew_step(eff, self.target, self._slew.rates, dt)
 
         # the phase integrates omega with the trapezoid rule over the slewing frequency; after
         # a pause its speed comes back along a raised cosine over ramp_time
@@ -263,24 +355,29 @@ class GaitGenerator:
         if state.envelope > 0.0 or state.running:
             state.theta += math.pi * (eff.frequency + new.frequency) * dt * speed
         self.effective = new
+        if self._slew is not None and new == self.target:
+            self._slew = None  # arrived
+            state.slew_duration, state.slew_fraction = 0.0, 1.0
 
         cycle = int(state.theta // TWO_PI)
         if cycle > state.cycle_index:
             state.cycle_index = cycle
             if self._pending is not None:
                 self.target, self._pending = self._pending, None
+                self._plan_slew()
             if self.cycles and state.running and cycle >= self.cycles:
                 state.running = False
                 state.finished_cycles = True
+                self._begin_ramp()
 
         # the envelope: a raised cosine of linear progress, so it starts and ends smoothly
         envelope_dot = 0.0
-        if self.ramp_time <= 0.0:
+        if self._ramp_duration <= 0.0:
             self._ramp_s = 1.0 if state.running else 0.0
         else:
             direction = 1.0 if state.running else -1.0
             before = self._ramp_s
-            self._ramp_s = min(1.0, max(0.0, before + direction * dt / self.ramp_time))
+            self._ramp_s = min(1.0, max(0.0, before + direction * dt / self._ramp_duration))
             if self._ramp_s != before and dt > 0.0:
                 envelope_dot = (0.5 * math.pi * math.sin(math.pi * self._ramp_s)
                                 * (self._ramp_s - before) / dt)
