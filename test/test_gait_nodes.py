@@ -16,6 +16,7 @@ import numpy as np
 from periwave_ros.cable_kinematics import CableKinematicsNode
 from periwave_ros.core import config
 from periwave_ros.core.cables import cord_lengths, invert, JointGeometry
+from periwave_ros.core.feasibility import ramp_duration
 from periwave_ros.core.params import ParamError
 from periwave_ros.gait_generator import DuplicateNodeError, GaitGeneratorNode
 from periwave_ros.qos import LATCHED
@@ -342,74 +343,174 @@ def test_bridge_fault_pauses_the_gait_and_start_resumes_without_jump(rig, bridge
     assert not r.gait.generator.state.paused
 
 
-def test_change_feasible_at_its_end_but_not_on_the_way_is_refused(rig):
-    # 3pi/2 -> 0 at 35 deg, 0.15 Hz: both ends are feasible, but while phi slews the
-    # peristaltic wave runs faster than omega and a pulley would pass max_pulley_speed
-    r = rig(autostart=True)
-    r.run(1.0)
-    effective = r.gait.generator.effective
-    result, = r.h.set_params('gait_generator', phi=0.0)
-    assert not result.successful
-    assert 'phi = 0.0' in result.reason and 'on the way' in result.reason
-    assert 'max_pulley_speed = 4.775 rad/s' in result.reason
-    assert r.gait.generator.effective == effective
-
-
 # -- issue 10, item 2: a short ramp_time made the motors jump ------------------------------------
-MAX_PULLEY_SPEED = 4.775  # rad/s, the default bound
 
 
-@pytest.mark.parametrize('when, ramp_time, refused', [
+@pytest.mark.parametrize('when, ramp_time, stretched', [
     ('walking', 0.1, True),     # the report: accepted, then ~/stop stepped 1.4 rad per 20 ms
     ('ramping_in', 0.1, True),  # a change during the ramp-in
-    ('paused', 0.3, True),      # the resume speeds the phase up over ramp_time
+    ('paused', 0.3, False),     # the resume's speed-up asks no more than the wave itself
     ('at_rest', 0.5, True),     # the next start ramps in with it
     ('walking', 1.1, True),     # just under the 1.13 s this wave needs
     ('walking', 1.2, False),
     ('walking', 3.0, False),
 ])
-def test_a_ramp_time_too_short_for_the_wave_is_refused_naming_the_bound(
-        rig, when, ramp_time, refused):
+def test_a_ramp_time_too_short_for_the_wave_is_a_minimum_the_ramps_stretch_beyond(
+        rig, when, ramp_time, stretched):
+    # issue 10 refused these (the motors jumped); issue 21: ramp_time is a minimum, and a
+    # ramp lasts as long as the wave needs (1.14 s here: 1.12 s + 2 %)
     r = rig(autostart=when != 'at_rest')
     r.run({'at_rest': 0.1, 'ramping_in': 0.5}.get(when, RAMP + 0.1))
     if when == 'paused':
         assert r.h.call(Trigger, '/gait_generator/pause', Trigger.Request()).success
     result, = r.h.set_params('gait_generator', ramp_time=ramp_time)
-    if refused:
-        assert not result.successful
-        for fragment in (f'ramp_time = {ramp_time}', 'start/stop ramp',
-                         f'exceeds max_pulley_speed = {MAX_PULLEY_SPEED} rad/s',
-                         'needs ramp_time >= 1.13 s'):
-            assert fragment in result.reason, result.reason
-        assert r.h.get_params('gait_generator', 'ramp_time') == [RAMP]
-    else:
-        assert result.successful, result.reason
-    # whatever was decided: the stop (or the start) now keeps every pulley within its bound
+    assert result.successful, result.reason
+    assert r.h.get_params('gait_generator', 'ramp_time') == [ramp_time]
+    # the stop (or the start) now keeps every pulley within its bound
     service = 'start' if when in ('at_rest', 'paused') else 'stop'
     first = len(r.goals)
-    assert r.h.call(Trigger, f'/gait_generator/{service}', Trigger.Request()).success
+    reply = r.h.call(Trigger, f'/gait_generator/{service}', Trigger.Request())
+    assert reply.success
+    duration = max(ramp_time, 1.14) if stretched else ramp_time
+    if when != 'paused':
+        assert reply.message.endswith(f'over {duration:g} s'), reply.message
+        assert r.gait.generator.state.ramp_duration == pytest.approx(duration)
     r.run(max(ramp_time, RAMP) + 0.2)
-    angles = np.array([m.position for m in r.goals[first - 1:]])
-    fastest = float(np.max(np.abs(np.diff(angles, axis=0)))) / TICK
-    assert fastest <= MAX_PULLEY_SPEED * 1.01, f'{fastest:.3f} rad/s'
+    assert pulley_speeds(r.goals[first - 1:]).max() <= BOUND
 
 
-def test_a_wave_change_the_ramp_cannot_follow_is_refused_naming_ramp_time(rig):
+def test_a_wave_change_the_ramp_time_cannot_follow_stretches_the_next_ramp(rig):
     r = rig(autostart=True)
     r.run(RAMP + 0.1)
     result, = r.h.set_params('gait_generator', ramp_time=1.2)
     assert result.successful, result.reason
     result, = r.h.set_params('gait_generator', a_vert_deg=45.0)  # needs 1.37 s of ramp
+    assert result.successful, result.reason
+    r.run(1.0)  # the slew of 5 deg arrives
+    first = len(r.goals)
+    reply = r.h.call(Trigger, '/gait_generator/stop', Trigger.Request())
+    assert reply.message == 'ramping out to the neutral pose over 1.4 s', reply.message
+    r.run(1.6)
+    assert r.gait.generator.at_rest
+    assert pulley_speeds(r.goals[first - 1:]).max() <= BOUND
+
+
+def test_a_start_up_ramp_time_too_short_is_stretched(rig):
+    r = rig(ramp_time=0.5)
+    r.run(0.1)  # the neutral pose
+    reply = r.h.call(Trigger, '/gait_generator/start', Trigger.Request())
+    assert reply.message == 'ramping in over 1.14 s', reply.message
+    first = len(r.goals)
+    r.run(1.3)
+    assert r.phases[-1].position[2] == 1.0  # full wave after 1.14 s, not 0.5 s
+    assert r.phases[-1].position[3] == pytest.approx(1.14)  # ramp_duration on gait_phase
+    assert pulley_speeds(r.goals[first - 1:]).max() <= BOUND
+
+
+# -- issue 21, item 3: live changes between two feasible waves were refused ---------------------
+BOUND = config.GAIT_TABLE.specs['max_pulley_speed'].default  # rad/s
+PI_40 = {'phi': math.pi, 'a_vert_deg': 40.0}
+
+
+def pulley_speeds(goals):
+    """Pulley speeds [rad/s] between consecutive motor_goals, by their stamps."""
+    angles = np.array([m.position for m in goals])
+    stamps = np.array([stamp_s(m) for m in goals])
+    return np.abs(np.diff(angles, axis=0)) / np.diff(stamps)[:, None]
+
+
+def phase_column(phases, name):
+    """One entry of gait_phase, by its name, over the messages."""
+    return np.array([m.position[list(m.name).index(name)] for m in phases])
+
+
+@pytest.mark.parametrize('start, changes, slowed, restart', [
+    # the issue's three: at phi = pi and 40 deg with ramp_time 3 s, the pitch-only robot
+    # (refused: "pulley speed 4.91 rad/s ... during a 3 s start/stop ramp")
+    ({**PI_40, 'ramp_time': 3.0}, [{'delta_l': 0.0}], False, None),
+    # a change made while that one still slews, taken from where the gait is
+    ({**PI_40, 'ramp_time': 3.0}, [{'delta_l': 0.0}, {'a_vert_deg': 30.0}], False, None),
+    # 35 -> 40 deg at phi = pi with the default 2 s ramp_time (refused: a stop could come
+    # during the slew); the next start needs 2.17 s of ramp
+    ({'phi': math.pi}, [{'a_vert_deg': 40.0}], False, 2.17),
+    # 3pi/2 -> 0 (refused: the slew itself passes the bound at the full phi_rate_max)
+    ({}, [{'phi': 0.0}], True, None),
+])
+def test_a_live_change_between_feasible_waves_is_accepted_and_adapted(
+        rig, start, changes, slowed, restart):
+    r = rig(autostart=True, **start)
+    logs = r.h.collect(Log, '/rosout', depth=1000)
+    ramp_time = start.get('ramp_time', RAMP)
+    r.run(ramp_time + 0.1)
+    first, first_phase = len(r.goals), len(r.phases)
+    for change in changes:  # through the parameter service, as `ros2 param set` does
+        result, = r.h.set_params('gait_generator', **change)
+        assert result.successful, result.reason
+        r.run(0.2)
+    gen = r.gait.generator
+    assert gen.slew is not None  # a stop comes while the slew is under way
+    frozen = gen.effective
+    reply = r.h.call(Trigger, '/gait_generator/stop', Trigger.Request())
+    assert reply.success
+    stop = gen.state.ramp_duration  # on the wave now played, which holds while it ramps out
+    assert stop == ramp_duration(frozen, ramp_time, PAPER, config.robot_limits(
+        r.gait._params.values)), reply.message
+    r.advance_until(lambda: gen.at_rest and gen.slew is None, stop + 10.0,
+                    'the ramp-out, then the slew at rest')
+    if restart is not None:  # the next start, on the wave asked for
+        reply = r.h.call(Trigger, '/gait_generator/start', Trigger.Request())
+        assert reply.message == f'ramping in over {restart:g} s', reply.message
+        r.run(restart + 0.2)
+    # the motor targets kept within max_pulley_speed along the whole way
+    speeds = pulley_speeds(r.goals[first - 1:])
+    assert speeds.max() <= BOUND, f'{speeds.max():.4f} rad/s'
+    assert gen.effective == config.wave_params(r.gait._params.values)
+    # each adaptation logged once, with the durations used, and shown on gait_phase
+    said = [m.msg for m in logs if m.name == 'gait_generator']
+    slowed_said = [m for m in said if m.startswith('live change slowed')]
+    stretched = [m for m in said if m.startswith(('ramping out over', 'ramping in over'))]
+    fractions = phase_column(r.phases[first_phase:], 'slew_fraction')
+    slews = phase_column(r.phases[first_phase:], 'slew_duration')
+    ramps = phase_column(r.phases[first_phase:], 'ramp_duration')
+    assert np.any(slews > 0.0) and slews[-1] == 0.0  # a bag shows the slew, then its end
+    assert ramps[-1] == (stop if restart is None else restart)
+    if slowed:
+        assert len(slowed_said) == 1, said
+        fraction = fractions.min()
+        assert 0.7 < fraction < 0.9
+        assert f'at {100 * fraction:.3g} % of the rate limits (phi at ' in slowed_said[0]
+        assert 'the slew takes 4.0' in slowed_said[0] and 'instead of 3.14 s' in slowed_said[0]
+    else:
+        assert not slowed_said and np.all(fractions == 1.0), said
+    expected = [f'ramping {way} over {d:g} s, longer than ramp_time = {ramp_time:g} s: this '
+                'wave needs it to keep every pulley within max_pulley_speed = 4.775 rad/s'
+                for way, d in (('out', stop), ('in', restart)) if d and d > ramp_time]
+    assert stretched == expected, said
+
+
+def test_the_speed_check_on_motor_goals_fails_without_the_adaptation(rig):
+    # the check above is one that can fail: the same phi change played at the full rate
+    r = rig(autostart=True)
+    r.run(RAMP + 0.1)
+    r.gait.generator.adapt = None  # slews at *_rate_max, as before issue 21
+    first = len(r.goals)
+    result, = r.h.set_params('gait_generator', phi=0.0)
+    assert result.successful, result.reason
+    r.run(3.3)
+    assert r.gait.generator.effective.phi == 0.0
+    assert pulley_speeds(r.goals[first - 1:]).max() > BOUND
+
+
+def test_a_change_whose_way_breaks_a_bound_at_any_speed_is_refused(rig):
+    # phi 0 and pi/4 are feasible at 50 deg and 0.15 Hz; the phases between are too fast
+    r = rig(autostart=True, a_vert_deg=50.0, phi=0.0, ramp_time=3.0)
+    r.run(0.5)
+    effective = r.gait.generator.effective
+    result, = r.h.set_params('gait_generator', phi=math.pi / 4)
     assert not result.successful
-    assert 'a_vert_deg = 45.0' in result.reason and 'ramp_time (1.2)' in result.reason
-    assert 'needs ramp_time >= 1.37 s' in result.reason, result.reason
-
-
-def test_a_start_up_ramp_time_too_short_fails_with_the_bound(rclpy_context):
-    with pytest.raises(ParamError) as info:
-        GaitGeneratorNode(context=rclpy_context,
-                          parameter_overrides=overrides(ramp_time=0.5, frequency=FREQ))
-    assert 'ramp_time = 0.5' in str(info.value) and 'needs ramp_time >= 1.13 s' in str(info.value)
+    assert 'phi = 0.785' in result.reason and 'would break a bound on the way' in result.reason
+    assert 'exceeds max_pulley_speed = 4.775 rad/s' in result.reason, result.reason
+    assert r.gait.generator.effective == effective and r.gait.generator.slew is None
 
 
 # -- issue 10, item 6: the gait walked on while the bridge was gone -------------------------------
