@@ -426,9 +426,8 @@ def phase_column(phases, name):
 
 @pytest.mark.parametrize('start, changes, slowed, restart', [
     # the issue's three: at phi = pi and 40 deg with ramp_time 3 s, the pitch-only robot
-    # (refused: "pulley speed 4.91 rad/s ... during a 3 s start/stop ramp")
-    ({**PI_40, 'ramp_time': 3.0}, [{'delta_l': 0.0}], False, None),
-    # a change made while that one still slews, taken from where the gait is
+    # (refused: "pulley speed 4.91 rad/s ... during a 3 s start/stop ramp"), then a change
+    # made while that one still slews, taken from where the gait is
     ({**PI_40, 'ramp_time': 3.0}, [{'delta_l': 0.0}, {'a_vert_deg': 30.0}], False, None),
     # 35 -> 40 deg at phi = pi with the default 2 s ramp_time (refused: a stop could come
     # during the slew); the next start needs 2.17 s of ramp
@@ -457,6 +456,7 @@ def test_a_live_change_between_feasible_waves_is_accepted_and_adapted(
         r.gait._params.values)), reply.message
     r.advance_until(lambda: gen.at_rest and gen.slew is None, stop + 10.0,
                     'the ramp-out, then the slew at rest')
+    r.run(0.1)  # gait_phase of the last instants too
     if restart is not None:  # the next start, on the wave asked for
         reply = r.h.call(Trigger, '/gait_generator/start', Trigger.Request())
         assert reply.message == f'ramping in over {restart:g} s', reply.message
