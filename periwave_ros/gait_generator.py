@@ -143,10 +143,11 @@ class GaitGeneratorNode(Node):
 
         The end is checked by the table (a wave that breaks a bound, or needs a ramp longer
         than ramp_time may be, is refused there). On the way, the generator slows the slew
-        until every pulley keeps within its bound, and a stop waits for no slew: what is left
-        to refuse is a pose out of bounds on the way, a wave on the way too fast by itself, or
-        a slew that would have to last longer than ``SLEW_LONGEST_S``. At rest nothing is
-        played: ``~/start`` ramps the asked-for wave in directly.
+        until every pulley keeps within its bound, and the slew waits while a ramp is under
+        way (the ramp is as long as the wave then played needs). What is left to refuse: a
+        pose out of bounds on the way, a wave on the way too fast by itself or too close to
+        the bound for a ramp, a slew that would last longer than ``SLEW_LONGEST_S``. At rest
+        nothing is played: ``~/start`` ramps the asked-for wave in directly.
         """
         if self._gen.at_rest:
             return
