@@ -49,6 +49,7 @@ from std_srvs.srv import SetBool, Trigger
 THROTTLE_S = 2.0
 GRAPH_CHECK_PERIOD_S = 0.25  # how often the motor_goals publishers are counted
 RECONNECT_PERIOD_S = 1.0
+CONTROL_THREAD_JOIN_S = 5.0  # how long stopping the cycle waits for the control thread
 STARTUP_ATTEMPTS = 3  # Sync Reads of the start-up and torque-on before giving up
 RETRIES = 2  # single reads/writes (start-up, services, alerts) repeat a lost reply
 REBOOT_SETTLE_S = 0.1  # after a reboot, wait this long before reading the error status back
@@ -133,6 +134,9 @@ class DynamixelBridgeNode(LifecycleNode):
         self._cycle_failed = self.create_guard_condition(self._raise_cycle_error)
         # the control thread finished a round of the slow poll: /diagnostics with its readings
         self._slow_round_done = self.create_guard_condition(self._publish_diagnostics_now)
+        # the control thread reconnected (torque off): the executor deactivates, in turn with
+        # ~/change_state (two transitions at once raise, which would end the node)
+        self._torque_went_off = self.create_guard_condition(self._on_torque_went_off)
         self._baud_in_use: Optional[int] = None  # read back at bring-up (no bus lock later)
         self._period = 1.0 / self._params.values.control_rate
         self._next_log: Dict[str, float] = {}
@@ -300,7 +304,11 @@ class DynamixelBridgeNode(LifecycleNode):
         self._cycle_stop.set()
         self._goal_intake.wake()
         if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=5.0)
+            thread.join(timeout=CONTROL_THREAD_JOIN_S)
+            if thread.is_alive():
+                self.get_logger().error(
+                    f'the control thread did not end within {CONTROL_THREAD_JOIN_S:g} s; it '
+                    'ends at its next step (its stop is set)')
         self._slow.cancel()
 
     def _control_loop(self) -> None:
@@ -343,12 +351,14 @@ class DynamixelBridgeNode(LifecycleNode):
             period = self._period
             deadline += period
             try:
-                delay = self._wait_for_deadline(deadline)
+                delay = self._wait_for_deadline(deadline, stop)
                 if delay < -period:
                     deadline = time.monotonic()
                 if stop.is_set() or not self._lock.acquire(timeout=period):
                     continue
                 try:
+                    if stop.is_set():  # stopped while this thread waited for the lock
+                        continue
                     # those that came after the wait (the cycle uses them); before the phase
                     # shift, which starts the next cycle's count of first arrivals
                     self._take_goals()
@@ -377,14 +387,16 @@ class DynamixelBridgeNode(LifecycleNode):
         else:
             self.get_logger().info(f'control thread: {scheduling.text}')
 
-    def _wait_for_deadline(self, deadline: float) -> float:
+    def _wait_for_deadline(self, deadline: float, stop: threading.Event) -> float:
         """
         Wait for ``deadline``; write goals that arrive meanwhile, once. Return the delay left.
 
         One early write at most between two cycles: a publisher faster than the control rate
-        then costs no more bus time than one at the rate (the cycle writes the rest).
+        then costs no more bus time than one at the rate (the cycle writes the rest). ``stop``
+        is the calling thread's own: a thread given up on (its join timed out) ends at once,
+        not on the next thread's event.
         """
-        stop, intake = self._cycle_stop, self._goal_intake
+        intake = self._goal_intake
         while True:
             delay = deadline - time.monotonic()
             if delay <= 0.0 or stop.is_set():
@@ -448,33 +460,58 @@ class DynamixelBridgeNode(LifecycleNode):
         self._next_log[key] = now + seconds
         return True
 
+    @_locked
+    def _on_torque_went_off(self) -> None:
+        """Deactivate after a reconnection, on the executor (never from the control thread)."""
+        self._sync_lifecycle()
+
     def _sync_lifecycle(self) -> None:
-        """Deactivate if torque went off by other means (e-stop, reconnection, a failed re-on)."""
+        """
+        Deactivate if torque went off by other means (e-stop, reconnection, a failed re-on).
+
+        Executor only: a lifecycle transition must not run beside one ~/change_state runs.
+        """
         if self._lifecycle == 'active' and not self._core.torque_on:
             self.trigger_deactivate()
 
     # -- bringing the servos up (configure, and again after a lost port) ---------------------
     def _bring_up(self, *, first: bool) -> None:
+        """
+        Open the port, identify and configure the servos, align the goals (torque off).
+
+        Under the node lock; the BridgeCore lock only while BridgeCore is changed, never
+        through the bus I/O (a reconnection to silent servos waits seconds on timeouts).
+        """
         p = self._params.values
         self._bus.open_port()
         self._baud_in_use = self._bus.baud_in_use
         self._warn_ftdi_latency(p.port)
         self._identify_servos()
-        self._configure_servos()
-        self._slow.byte_time_s = 10.0 / (p.baud_rate if self._baud_in_use is None
-                                         else self._baud_in_use)
-        self._slow.return_delay_s = self._bus.return_delay
-        if first:
-            self._load_zero_offsets()
-        self._restore_frames(first)
-        self._bus.sync_write_goal_positions(self._core.align_goals())
+        hardware_errors = self._configure_servos()
+        states = self._read_all_states()
+        with self._core_lock:
+            self._core.torque_on = False
+            for dxl_id, bits in hardware_errors.items():
+                status = self._core.by_id[dxl_id]
+                status.hardware_error, status.alert = bits, bool(bits)
+            self._slow.byte_time_s = 10.0 / (p.baud_rate if self._baud_in_use is None
+                                             else self._baud_in_use)
+            self._slow.return_delay_s = self._bus.return_delay
+            if first:
+                self._load_zero_offsets()
+            self._restore_frames(first, states)
+            goals = self._core.align_goals()
+        self._bus.sync_write_goal_positions(goals)
         self._watchdog_armed = False
-        self._report_state_after_bring_up(first)
-        self.get_logger().info(
-            f'dynamixel_bridge up on {p.port} at {self._baud_text()}: '
-            + ', '.join(f'{s.motor.label} {s.angle:+.3f} rad' for s in self._core.status.values())
-            + f'; wire time per cycle {1e3 * self._wire_time:.2f} ms at {p.control_rate:g} Hz')
-        self._publish_state()
+        with self._core_lock:
+            self._report_state_after_bring_up(first)
+            self.get_logger().info(
+                f'dynamixel_bridge up on {p.port} at {self._baud_text()}: '
+                + ', '.join(f'{s.motor.label} {s.angle:+.3f} rad'
+                            for s in self._core.status.values())
+                + f'; wire time per cycle {1e3 * self._wire_time:.2f} ms at '
+                f'{p.control_rate:g} Hz')
+            self._publish_state()
 
     def _warn_ftdi_latency(self, port: str) -> None:
         latency = ftdi_latency_ms(port)
@@ -504,8 +541,8 @@ class DynamixelBridgeNode(LifecycleNode):
             raise BridgeStartupError(f'{"; ".join(wrong)}, expected {bl.EXPECTED_MODEL} '
                                      '(2XL430-W250)')
 
-    def _configure_servos(self) -> None:
-        """Return delay, torque off, hardware errors, operating mode, watchdog, profiles."""
+    def _configure_servos(self) -> Dict[int, int]:
+        """Return delay, torque off, operating mode, watchdog, profiles; hardware errors by ID."""
         bus = self._bus
         delays = {m.dxl_id: bus.read(m.dxl_id, ct.RETURN_DELAY_TIME) for m in self._motors}
         slowest = max(delays.values()) * ct.RETURN_DELAY_UNIT_S
@@ -521,15 +558,14 @@ class DynamixelBridgeNode(LifecycleNode):
         # either of its two axes holds torque
         for motor in self._motors:
             bus.write(motor.dxl_id, ct.TORQUE_ENABLE, 0)
+        hardware_errors = {}
         for motor in self._motors:
-            status = self._core.by_id[motor.dxl_id]
-            status.hardware_error = bus.read(motor.dxl_id, ct.HARDWARE_ERROR_STATUS)
-            status.alert = bool(status.hardware_error)
+            hardware_errors[motor.dxl_id] = bus.read(motor.dxl_id, ct.HARDWARE_ERROR_STATUS)
             if bus.read(motor.dxl_id, ct.OPERATING_MODE) != ct.OperatingMode.EXTENDED_POSITION:
                 bus.write(motor.dxl_id, ct.OPERATING_MODE, ct.OperatingMode.EXTENDED_POSITION)
             bus.write(motor.dxl_id, ct.BUS_WATCHDOG, 0)  # clears a tripped watchdog too
         self._write_profiles()
-        self._core.torque_on = False
+        return hardware_errors
 
     def _load_zero_offsets(self) -> None:
         p = self._params.values
@@ -542,9 +578,8 @@ class DynamixelBridgeNode(LifecycleNode):
         for name, status in self._core.status.items():
             status.zero_offset = 0 if offsets is None else offsets[name]
 
-    def _restore_frames(self, first: bool) -> None:
-        """Read every present position and restore the whole turns."""
-        states = self._read_all_states()
+    def _restore_frames(self, first: bool, states: Dict[int, object]) -> None:
+        """Restore the whole turns from every present position (``states``, by ID)."""
         for dxl_id, state in states.items():
             status = self._core.by_id[dxl_id]
             last_true = status.true_ticks
@@ -636,10 +671,12 @@ class DynamixelBridgeNode(LifecycleNode):
         started = time.monotonic()
         try:
             with self._core_lock:
-                if self._core.state == bl.BridgeState.PORT_LOST:
-                    self._try_reconnect()
-                    return
-                goals = self._decide_goals(started)
+                lost = self._core.state == bl.BridgeState.PORT_LOST
+                if not lost:
+                    goals = self._decide_goals(started)
+            if lost:  # its I/O (seconds, with silent servos) without the BridgeCore lock
+                self._try_reconnect()
+                return
             early, self._early_goals = self._early_goals, None
             if goals and goals != early:  # unchanged since the early write: not sent twice
                 # nor goals unchanged since the last cycle's: the Sync Read feeds the watchdog
@@ -847,10 +884,11 @@ class DynamixelBridgeNode(LifecycleNode):
             self._bus.close()
             if self._every('reconnect', THROTTLE_S * 5):
                 self.get_logger().warning(f'reconnect failed: {error}')
-            self._core.set_state(bl.BridgeState.PORT_LOST, f'reconnecting: {error}')
+            with self._core_lock:
+                self._core.set_state(bl.BridgeState.PORT_LOST, f'reconnecting: {error}')
             return
         self._last_cycle_start = None
-        self._sync_lifecycle()  # back with torque off: active -> inactive
+        self._torque_went_off.trigger()  # back with torque off: active -> inactive
 
     # -- slow poll and diagnostics ----------------------------------------------------------
     def _on_slow(self) -> None:

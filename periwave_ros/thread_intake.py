@@ -97,8 +97,8 @@ class ThreadIntake:
         Events that came meanwhile have their callbacks run here, in the caller's thread.
         """
         wait_set = self._wait_set
-        if wait_set is None:
-            return False
+        if wait_set is None or self._owner is not threading.current_thread():
+            return False  # one thread at a time on a wait set (another crashed the process)
         sub, guard, handlers = self.subscription.handle, self._guard.handle, self._handlers
         entered = []
         try:

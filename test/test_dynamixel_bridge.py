@@ -30,7 +30,9 @@ from periwave_ros.core.virtual_bus import VirtualBus
 from periwave_ros.dynamixel_bridge import BridgeStartupError, DynamixelBridgeNode
 import pytest
 from rcl_interfaces.msg import Log
+from rcl_interfaces.srv import GetParameters
 import rclpy
+from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -1298,6 +1300,105 @@ def test_a_stalled_bridge_recovers_from_tripped_watchdogs(rig):
     made.h.spin_until(lambda: made.registers(ct.GOAL_POSITION) == [
         ticks(made, n, 0.2) for n in NAMES], 5, 'goals accepted again')
 
+
+
+def test_executor_calls_answer_promptly_while_reconnecting_to_silent_servos(rig, tmp_path):
+    # The port is back but the servos are silent (their supply off): each reconnection pings
+    # every servo to its timeouts (about 2.4 s here). The control thread did that under the
+    # BridgeCore lock, which the executor's slow timer takes, so parameter services and
+    # /diagnostics waited seconds behind it (issue 22: 4.9 s for a get_parameters).
+    bus = VirtualBus(IDS, link_path=str(tmp_path / 'u2d2')).start()
+    made = rig(bus=bus, torque_policy='on_start')
+    made.wait_state('holding')
+    client = made.h.probe.create_client(GetParameters, '/dynamixel_bridge/get_parameters')
+    made.h.spin_until(client.service_is_ready, 10, 'get_parameters')
+    made.h.spin_for(0.2)
+    bus.vanish_port()
+    made.wait_state('port_lost')
+    for dxl_id in IDS:
+        bus.set_silent(dxl_id)
+    bus.restore_port()
+    diagnostics, began_s = len(made.diagnostics), time.monotonic()
+    worst = 0.0
+    while 'no answer from motor1 (ID 1)' not in made.node._core.detail:  # one whole attempt
+        assert time.monotonic() < began_s + 15.0, 'no reconnection to the silent servos'
+        began = time.monotonic()
+        future = client.call_async(GetParameters.Request(names=['control_rate']))
+        made.h.spin_until(future.done, 10, 'get_parameters')
+        worst = max(worst, time.monotonic() - began)
+    assert worst < 0.5, f'get_parameters took {worst:.2f} s while reconnecting'
+    took = time.monotonic() - began_s
+    # diagnostics_period 0.2 s: /diagnostics go on through the reconnection
+    assert len(made.diagnostics) - diagnostics >= took / 0.2 / 2, f'{took:.1f} s'
+
+
+def test_a_deactivate_request_during_a_reconnection_leaves_the_node_running(rig, tmp_path):
+    # Back from a lost port with torque off, the control thread deactivated the node itself.
+    # A ~/change_state deactivate that came during the reconnection was in transition then:
+    # the second transition raised in the control thread, which ended the node (issue 22).
+    bus = VirtualBus(IDS, link_path=str(tmp_path / 'u2d2')).start()
+    made = rig(bus=bus, torque_policy='on_start')
+    made.wait_state('holding')
+    client = made.h.probe.create_client(ChangeState, '/dynamixel_bridge/change_state')
+    made.h.spin_until(client.service_is_ready, 10, 'change_state')
+    made.h.spin_for(0.2)
+    bus.vanish_port()
+    made.wait_state('port_lost')
+    request = ChangeState.Request()
+    request.transition.label = 'deactivate'
+    futures = []
+
+    def on_write(wall, dxl_id, address, data):
+        if address == ct.TORQUE_ENABLE.address and not futures:  # the reconnection's torque off
+            futures.append(client.call_async(request))
+
+    bus.add_write_listener(on_write)
+    bus.set_latency(0.003)  # a slower bring-up: the request is in transition before it ends
+    bus.restore_port()
+    made.h.spin_until(lambda: futures and futures[0].done(), 10, 'the deactivate response')
+    assert futures[0].result().success
+    made.wait_state('ready')
+    made.h.spin_for(0.5)  # an error of the control thread would be raised here
+    assert made.node.lifecycle_state == 'inactive'
+    state = made.h.call(GetState, '/dynamixel_bridge/get_state', GetState.Request())
+    assert state.current_state.label == 'inactive'
+    cycles = made.node.stats.cycles
+    made.h.spin_for(0.3)
+    assert made.node.stats.cycles > cycles  # the control cycle runs on
+
+
+def test_a_control_thread_given_up_on_ends_without_running_beside_the_next(rig, monkeypatch):
+    # Stopping the cycle waits CONTROL_THREAD_JOIN_S for the control thread. One still running
+    # then (stalled) waited for its next deadline on the stop event of the thread started after
+    # it, not on its own: two control threads ran (issue 22).
+    monkeypatch.setattr(dynamixel_bridge, 'CONTROL_THREAD_JOIN_S', 0.05)
+    made = rig(control_rate=1.0, bus_watchdog=0.0)  # a period of 1 s: the old thread's wait
+    made.wait_state('ready')
+    old = made.node._cycle_thread
+    stalled, release = threading.Event(), threading.Event()
+    apply = realtime.apply_thread_priority
+
+    def stalling(priority, started_with=None):
+        if threading.current_thread() is old:
+            stalled.set()
+            release.wait(10.0)
+        return apply(priority, started_with)
+
+    monkeypatch.setattr(realtime, 'apply_thread_priority', stalling)
+    assert made.h.set_params('dynamixel_bridge', control_thread_priority=1)[0].successful
+    made.h.spin_until(stalled.is_set, 5, 'the control thread stalled')
+    try:
+        assert made.node.trigger_cleanup() == TransitionCallbackReturn.SUCCESS  # gives up on it
+        assert made.node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert made.node._cycle_thread is not old
+    finally:
+        release.set()
+    old.join(timeout=0.5)
+    assert not old.is_alive(), 'the old control thread runs beside the new one'
+    made.wait_state('ready')
+    cycles = made.node.stats.cycles
+    made.h.spin_for(1.5)
+    assert made.node.stats.cycles > cycles  # the new one runs
 
 # -- services ----------------------------------------------------------------------------------
 def test_emergency_stop_and_enable_torque(rig):
