@@ -1301,7 +1301,6 @@ def test_a_stalled_bridge_recovers_from_tripped_watchdogs(rig):
         ticks(made, n, 0.2) for n in NAMES], 5, 'goals accepted again')
 
 
-
 def test_executor_calls_answer_promptly_while_reconnecting_to_silent_servos(rig, tmp_path):
     # The port is back but the servos are silent (their supply off): each reconnection pings
     # every servo to its timeouts (about 2.4 s here). The control thread did that under the
@@ -1399,6 +1398,7 @@ def test_a_control_thread_given_up_on_ends_without_running_beside_the_next(rig, 
     cycles = made.node.stats.cycles
     made.h.spin_for(1.5)
     assert made.node.stats.cycles > cycles  # the new one runs
+
 
 # -- services ----------------------------------------------------------------------------------
 def test_emergency_stop_and_enable_torque(rig):
