@@ -293,15 +293,15 @@ class Bench:
         self.conn.send('log')
         self.conn.recv()
         self.talker.send(('mark',))
-        self.bridge.stats = self._bl.CycleStats(window=100000)
+        self.bridge.hardware.stats = self._bl.CycleStats(window=100000)
         reads_before = sum(s.reads - s.answers for s in self.bridge._core.status.values())
         cpu0 = process_cpu_s()
-        thread_cpu0 = getattr(self.bridge, 'control_thread_cpu_s', 0.0)
+        thread_cpu0 = self.bridge.control_loop.cpu_s
         started = time.monotonic()
         self.spin(seconds)
         elapsed = time.monotonic() - started
         cpu = process_cpu_s() - cpu0
-        thread_cpu = getattr(self.bridge, 'control_thread_cpu_s', 0.0) - thread_cpu0
+        thread_cpu = self.bridge.control_loop.cpu_s - thread_cpu0
         self.talker.send(('stop',))
         self.sent = self.talker.recv()
         stats = self.bridge.stats

@@ -231,7 +231,8 @@ def run_layout(layout: str, seconds: float, domain_id: int, lead_s: float,
         time.sleep(2.5)  # the ramp-in, then measure the walking gait
         load_before = os.getloadavg()
         if bridge is not None:
-            bridge.stats = type(bridge.stats)(window=100000)  # the walking gait's cycles only
+            # the walking gait's cycles only
+            bridge.hardware.stats = type(bridge.stats)(window=100000)
         pids = [os.getpid()] + ([bridge_process.pid] if bridge_process is not None else [])
         cpu_before = [cpu_seconds(pid) for pid in pids]
         window = (time.time(), None)

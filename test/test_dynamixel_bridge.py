@@ -24,6 +24,8 @@ from periwave_ros.core import bridge_logic as bl
 from periwave_ros.core import control_table as ct
 from periwave_ros.core import params as P
 from periwave_ros.core import realtime
+from periwave_ros.core.bridge import loop as bridge_loop
+from periwave_ros.core.bridge.system import DynamixelSystem
 from periwave_ros.core.dxl_bus import DxlBus, GOAL_RESEND_S, ServoState
 from periwave_ros.core.slow_poll import SlowPoll, SlowRead
 from periwave_ros.core.virtual_bus import VirtualBus
@@ -1370,10 +1372,10 @@ def test_a_control_thread_given_up_on_ends_without_running_beside_the_next(rig, 
     # Stopping the cycle waits CONTROL_THREAD_JOIN_S for the control thread. One still running
     # then (stalled) waited for its next deadline on the stop event of the thread started after
     # it, not on its own: two control threads ran (issue 22).
-    monkeypatch.setattr(dynamixel_bridge, 'CONTROL_THREAD_JOIN_S', 0.05)
+    monkeypatch.setattr(bridge_loop, 'CONTROL_THREAD_JOIN_S', 0.05)
     made = rig(control_rate=1.0, bus_watchdog=0.0)  # a period of 1 s: the old thread's wait
     made.wait_state('ready')
-    old = made.node._cycle_thread
+    old = made.node.control_loop.thread
     stalled, release = threading.Event(), threading.Event()
     apply = realtime.apply_thread_priority
 
@@ -1389,7 +1391,7 @@ def test_a_control_thread_given_up_on_ends_without_running_beside_the_next(rig, 
     try:
         assert made.node.trigger_cleanup() == TransitionCallbackReturn.SUCCESS  # gives up on it
         assert made.node.trigger_configure() == TransitionCallbackReturn.SUCCESS
-        assert made.node._cycle_thread is not old
+        assert made.node.control_loop.thread is not old
     finally:
         release.set()
     old.join(timeout=0.5)
@@ -1566,7 +1568,7 @@ def test_control_thread_priority_is_applied_live_and_said_in_the_diagnostics(rig
     made.wait_state('holding')
 
     def control_thread():
-        tid = made.node._cycle_thread.native_id
+        tid = made.node.control_loop.thread.native_id
         return os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
 
     def diagnosed(text):
@@ -1654,14 +1656,14 @@ def test_startup_refusal_exits_with_status_2(tmp_path):
 
 def test_torque_off_after_an_exception(tmp_path, monkeypatch):
     with VirtualBus(IDS) as bus:
-        original = DynamixelBridgeNode._on_cycle
+        original = DynamixelSystem.cycle
 
-        def failing_cycle(node):
-            original(node)
+        def failing_cycle(system, early):
+            original(system, early)
             if all(bus.axis(i).register(ct.TORQUE_ENABLE) for i in IDS):
                 raise RuntimeError('a bug in a callback')
 
-        monkeypatch.setattr(DynamixelBridgeNode, '_on_cycle', failing_cycle)
+        monkeypatch.setattr(DynamixelSystem, 'cycle', failing_cycle)
         with pytest.raises(RuntimeError, match='a bug in a callback'):
             dynamixel_bridge.main(bridge_args(bus, tmp_path))
         assert not rclpy.ok()
