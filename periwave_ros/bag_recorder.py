@@ -4,9 +4,12 @@ bag_recorder: record the robot's topics and parameters into an MCAP bag (rosbag2
 Raw subscriptions hand the serialized CDR bytes straight to :class:`BagWriter`; nothing is
 deserialized on the hot path. They belong to a second node, ``<name>_intake``, that no
 executor spins: a timer takes every waiting message every 5 ms, so the executor wakes 200
-times a second, not once per message. A graph poll picks up topics and nodes that appear later, a
-flush timer keeps what is on disk at most ``flush_period`` old, and each node's parameters
-are snapshotted through its own parameter services without ever blocking the executor.
+times a second, not once per message (that take is not public rclpy: :mod:`rclpy_take`;
+without it, ``public=True``, an executor of its own spins the intake node in a thread and
+the subscriptions' callbacks queue for the timer). A graph poll picks up topics and nodes
+that appear later, a flush timer keeps what is on disk at most ``flush_period`` old, and each
+node's parameters are snapshotted through its own parameter services without ever blocking
+the executor.
 
 In-process use (e.g. from ``bringup``)::
 
@@ -18,12 +21,14 @@ In-process use (e.g. from ``bringup``)::
     recorder.destroy_node()
 """
 
+import collections
 import os
 from pathlib import Path
 import threading
 import time
 from typing import Callable, Dict, List, Optional, Tuple
 
+from periwave_ros import rclpy_take
 from periwave_ros.core import recording as R
 from periwave_ros.core.bag import BagError, BagWriteError, BagWriter, new_bag_dir
 from periwave_ros.core.bag import parameter_snapshot
@@ -34,6 +39,7 @@ from periwave_ros.ros_params import NodeParameters
 from rcl_interfaces.srv import GetParameters, ListParameters
 import rclpy
 from rclpy.exceptions import InvalidHandle
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import parameter_value_to_python
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -53,6 +59,13 @@ MAX_TAKE = 5000
 
 def _never_called(data, info) -> None:
     """Stand in for the callback of a recording subscription: it is taken from, not spun."""
+
+
+def _queue_into(pending: collections.deque):
+    """Return the callback of a recording subscription on public rclpy: it queues (data, info)."""
+    def queue(data, info) -> None:
+        pending.append((data, info))
+    return queue
 
 
 class RecorderError(RuntimeError):
@@ -78,7 +91,7 @@ class _Recorded:
     """One recorded topic: its subscription, type and what its publishers offered."""
 
     __slots__ = ('subscription', 'type_name', 'offers', 'request', 'type_hash', 'msg_type',
-                 'last_log_ns')
+                 'last_log_ns', 'pending')
 
     def __init__(self, subscription, type_name: str, offers: List[R.QosOffer],
                  request: R.RequestedQos, type_hash: str = '', msg_type=None):
@@ -89,6 +102,7 @@ class _Recorded:
         self.offers = offers
         self.request = request
         self.type_hash = type_hash
+        self.pending = collections.deque()  # public rclpy: what the callback got since a take
 
 
 # a snapshot request unanswered this long is sent again (then twice as long, as ServiceCalls)
@@ -117,8 +131,10 @@ class _Snapshot:
 class BagRecorder(Node):
     """Records the selected topics, parameter snapshots and trial metadata into MCAP bags."""
 
-    def __init__(self, node_name: str = 'bag_recorder', *, writer_factory=BagWriter, **kwargs):
+    def __init__(self, node_name: str = 'bag_recorder', *, writer_factory=BagWriter,
+                 public=None, **kwargs):
         super().__init__(node_name, **kwargs)
+        self.public = (not rclpy_take.AVAILABLE) if public is None else public
         self._params = NodeParameters(self, R.RECORDER_TABLE, on_applied=self._on_params)
         self._writer_factory = writer_factory
         self._lock = threading.RLock()  # writer swaps vs. the hot path, if run multi-threaded
@@ -139,6 +155,12 @@ class BagRecorder(Node):
         self._intake = rclpy.create_node(
             self.get_name() + INTAKE_SUFFIX, namespace=self.get_namespace(), context=self.context,
             use_global_arguments=False, start_parameter_services=False, enable_rosout=False)
+        self._intake_executor = None
+        if self.public:  # public rclpy: the callbacks queue, on a thread of their own
+            self._intake_executor = SingleThreadedExecutor(context=self.context)
+            self._intake_executor.add_node(self._intake)
+            threading.Thread(target=self._intake_executor.spin, name='bag_intake',
+                             daemon=True).start()
         self._take_timer = self.create_timer(TAKE_PERIOD_S, self._on_take_timer)
         self._flush_timer = self.create_timer(p.flush_period, self._on_flush_timer)
         self._discovery_timer = self.create_timer(p.discovery_period, self._on_discovery_timer)
@@ -214,6 +236,8 @@ class BagRecorder(Node):
     def destroy_node(self) -> None:
         """Destroy the node and its intake node (which holds the recording subscriptions)."""
         super().destroy_node()
+        if self._intake_executor is not None:
+            self._intake_executor.shutdown(timeout_sec=1.0)
         self._intake.destroy_node()
 
     def close(self) -> None:
@@ -317,17 +341,14 @@ class BagRecorder(Node):
             if writer is None:
                 return
             for topic, rec in self._recorded.items():
-                batch = []
-                try:
-                    with rec.subscription.handle:
-                        take = rec.subscription.handle.take_message
-                        for _ in range(MAX_TAKE):
-                            taken = take(rec.msg_type, True)
-                            if taken is None:
-                                break
-                            batch.append(taken)
-                except InvalidHandle:
-                    continue  # destroyed meanwhile (stop, split, re-subscribe)
+                if self.public:
+                    pending = rec.pending
+                    batch = [pending.popleft() for _ in range(min(len(pending), MAX_TAKE))]
+                else:
+                    try:
+                        batch = rclpy_take.take(rec.subscription, MAX_TAKE)
+                    except InvalidHandle:
+                        continue  # destroyed meanwhile (stop, split, re-subscribe)
                 if not batch:
                     continue
                 stamps = self._receive_clock.stamp_many(
@@ -452,7 +473,8 @@ class BagRecorder(Node):
                     self._fail(error)
                     return
             rec.subscription = self._intake.create_subscription(
-                msg_type, topic, _never_called, qos, raw=True)
+                msg_type, topic, _queue_into(rec.pending) if self.public else _never_called,
+                qos, raw=True)
             self._recorded[topic] = rec
         self.get_logger().info(f'recording {topic} [{type_name}] '
                                f'({request.reliability}, {request.durability})')

@@ -12,15 +12,22 @@ and runs the event callbacks (matched publishers, incompatible QoS) itself. The 
 with the data: an executor that waited on the events of a subscription another wait set
 waits on woke for every message with nothing to do (about 440 times a second for 50
 messages a second here, Fast DDS). Released, the executor runs the callbacks as usual.
+
+The wait set of its own and the take are not public rclpy (:mod:`periwave_ros.rclpy_take`).
+Without them (``public=True``, the default where :data:`rclpy_take.AVAILABLE` is false) the
+executor keeps the subscription and its events; while a thread has claimed it, the callback
+queues each message for that thread (:meth:`~ThreadIntake.wait` then waits on the queue), at
+the cost of one executor wake-up per message.
 """
 
+import collections
 import threading
 from typing import List
 
+from periwave_ros import rclpy_take
 from rclpy.callback_groups import CallbackGroup
 from rclpy.exceptions import InvalidHandle
 from rclpy.guard_condition import GuardCondition
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
 MAX_TAKE = 100  # messages taken per call at most (a queue is 10 deep here)
 
@@ -47,23 +54,29 @@ class ThreadIntake:
 
     group_type = _ThreadOwnedGroup
 
-    def __init__(self, node, msg_type, topic: str, callback, qos, **kwargs):
+    def __init__(self, node, msg_type, topic: str, callback, qos, *, public=None, **kwargs):
         self._node = node
         self._msg_type = msg_type
+        self.public = (not rclpy_take.AVAILABLE) if public is None else public
+        self._callback = callback
         self._group = self.group_type()
-        self.subscription = node.create_subscription(msg_type, topic, callback, qos,
-                                                     callback_group=self._group, **kwargs)
+        self.subscription = node.create_subscription(
+            msg_type, topic, self._on_message if self.public else callback, qos,
+            callback_group=self._group, **kwargs)
         self._guard = GuardCondition(None, None, context=node.context)
         self._wait_set = None
-        self._handlers = ()
         self._owner = None
+        self._queue = collections.deque()  # public: what the executor got while claimed
+        self._ready = threading.Condition()
+        self._woken = False
 
     def claim(self) -> None:
         """Take the subscription from the executor (call from the thread that will wait)."""
-        self._handlers = tuple(self.subscription.event_handlers)
-        self._wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, len(self._handlers),
-                                        self._node.context.handle)
         self._owner = threading.current_thread()
+        if self.public:
+            return  # the executor keeps it; _on_message queues for this thread
+        self._wait_set = rclpy_take.SubscriptionWaitSet(self.subscription, self._guard,
+                                                        self._node.context)
         self._group.owned = True
         self._wake_executor()  # its wait set still holds the subscription and its events
 
@@ -72,10 +85,14 @@ class ThreadIntake:
         if self._owner is not threading.current_thread():
             return  # not this thread's (a late release of a thread given up on)
         self._owner = None
+        if self.public:
+            for msg in self.take():  # queued meanwhile: the callback, as the executor would
+                self._callback(msg)
+            return
         self._group.owned = False
         wait_set, self._wait_set = self._wait_set, None
         if wait_set is not None:
-            wait_set.destroy_when_not_in_use()
+            wait_set.destroy()
         self._wake_executor()  # its wait set was built without the subscription
 
     def _wake_executor(self) -> None:
@@ -86,57 +103,53 @@ class ThreadIntake:
             except InvalidHandle:  # shutting down
                 pass
 
+    def _on_message(self, msg) -> None:
+        """Public: queue the message for the thread that claimed it, or run the callback."""
+        if self._owner is None:
+            self._callback(msg)
+            return
+        with self._ready:
+            self._queue.append(msg)
+            self._ready.notify()
+
     def wake(self) -> None:
         """End a :meth:`wait` early (from any thread)."""
+        if self.public:
+            with self._ready:
+                self._woken = True
+                self._ready.notify_all()
+            return
         self._guard.trigger()
 
     def wait(self, timeout_s: float) -> bool:
         """
         Wait up to ``timeout_s`` for a message or :meth:`wake`; True if a message waits.
 
-        Events that came meanwhile have their callbacks run here, in the caller's thread.
+        Events that came meanwhile have their callbacks run here, in the caller's thread
+        (public: on the executor, as usual).
         """
-        wait_set = self._wait_set
-        if wait_set is None or self._owner is not threading.current_thread():
+        if self._owner is not threading.current_thread():
             return False  # one thread at a time on a wait set (another crashed the process)
-        sub, guard, handlers = self.subscription.handle, self._guard.handle, self._handlers
-        entered = []
-        try:
-            for entity in (sub, guard, *handlers):  # in use: not destroyed under the wait
-                entity.__enter__()
-                entered.append(entity)
-            wait_set.clear_entities()
-            wait_set.add_subscription(sub)
-            wait_set.add_guard_condition(guard)
-            for handler in handlers:
-                handler.add_to_wait_set(wait_set)
-            wait_set.wait(max(0, int(timeout_s * 1e9)))
-            for handler in handlers:
-                if handler.is_ready(wait_set):
-                    data = handler.take_data()
-                    if data:
-                        handler.callback(data)
-            return wait_set.is_ready('subscription', 0)
-        except InvalidHandle:  # the node is being destroyed
-            return False
-        finally:
-            for entity in reversed(entered):
-                entity.__exit__(None, None, None)
+        if self.public:
+            with self._ready:
+                if not self._queue and not self._woken:
+                    self._ready.wait(timeout_s)
+                self._woken = False
+                return bool(self._queue)
+        wait_set = self._wait_set
+        return wait_set is not None and bool(wait_set.wait(timeout_s))
 
     def take(self) -> List[object]:
         """Return the messages waiting, oldest first (none if the node is being destroyed)."""
-        messages = []
+        if self.public:
+            messages = []
+            while self._queue and len(messages) < MAX_TAKE:
+                messages.append(self._queue.popleft())
+            return messages
         try:
-            with self.subscription.handle:
-                take = self.subscription.handle.take_message
-                for _ in range(MAX_TAKE):
-                    taken = take(self._msg_type, False)
-                    if taken is None:
-                        break
-                    messages.append(taken[0])
+            return [msg for msg, _ in rclpy_take.take(self.subscription, MAX_TAKE)]
         except InvalidHandle:
-            pass
-        return messages
+            return []
 
     def destroy(self) -> None:
         """Destroy the wake-up guard (the node destroys the subscription)."""

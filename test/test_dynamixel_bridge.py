@@ -20,6 +20,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from harness import Harness, interrupt_when, subprocess_env
 from lifecycle_msgs.srv import ChangeState, GetState
 from periwave_ros import dynamixel_bridge
+from periwave_ros import rclpy_take
 from periwave_ros.core import bridge_logic as bl
 from periwave_ros.core import control_table as ct
 from periwave_ros.core import params as P
@@ -939,8 +940,16 @@ def test_activate_is_refused_while_a_motor_is_faulted(rig):
 
 
 # -- goals and states --------------------------------------------------------------------------
-def test_goals_reach_the_goal_registers_and_states_come_back(rig):
+# the control thread takes motor_goals on a wait set of its own (rclpy_take), or on public rclpy
+# only (the executor's callback queues for it): both paths
+INTAKE_PATHS = pytest.mark.parametrize('public', [False, True], ids=['raw_take', 'public_rclpy'])
+
+
+@INTAKE_PATHS
+def test_goals_reach_the_goal_registers_and_states_come_back(rig, monkeypatch, public):
+    monkeypatch.setattr(rclpy_take, 'AVAILABLE', not public)
     made = rig(torque_policy='on_start')
+    assert made.node._goal_intake.public == public
     angles = [0.05 * i for i in range(1, 9)]
     made.stream(angles, 0.3)
     made.wait_state('running')
@@ -955,8 +964,10 @@ def test_goals_reach_the_goal_registers_and_states_come_back(rig):
     assert values['state'] == 'RUNNING' and float(values['cycle_time_median_ms']) > 0.0
 
 
-def test_a_goal_is_written_when_it_arrives_not_at_the_next_cycle(rig):
+@INTAKE_PATHS
+def test_a_goal_is_written_when_it_arrives_not_at_the_next_cycle(rig, monkeypatch, public):
     # one cycle a second: a goal sent just after a cycle used to wait ~1 s for the next one
+    monkeypatch.setattr(rclpy_take, 'AVAILABLE', not public)
     made = rig(torque_policy='on_start', control_rate=1.0, bus_watchdog=0.0,
                command_timeout=5.0)
     made.stream([0.0] * 8, 0.3)
