@@ -26,7 +26,6 @@ goal that jumps (after torque-on, a HOLDING spell, a restarted gait) is caught u
 ``goal_catch_up_speed`` instead of at the servos' profile velocity.
 """
 
-
 import functools
 import sys
 import time
@@ -403,7 +402,8 @@ class DynamixelBridgeNode(LifecycleNode):
         Return False if the port was open and torque off was not confirmed by every servo
         (``run_node`` then exits with status 1: a parent, such as bringup, learns it).
         """
-        self._stop_cycle()
+        if not self.hardware.closed:
+            self._stop_cycle()
         return self.hardware.close()
 
     def destroy_node(self):

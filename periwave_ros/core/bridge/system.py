@@ -81,7 +81,7 @@ class DynamixelSystem:
         self._warned_zero_stamp = False
         self._catching_up: List[str] = []
         self._next_log: Dict[str, float] = {}
-        self._closed = False
+        self.closed = False  # close() ran (torque off, port released)
         self._closed_cleanly = True  # close() confirmed torque off on every servo (or no port)
 
     # -- the lifecycle (under ``lock`` and ``core_lock``) -----------------------------------
@@ -162,9 +162,9 @@ class DynamixelSystem:
 
         Return False if the port was open and torque off was not confirmed by every servo.
         """
-        if self._closed:
+        if self.closed:
             return self._closed_cleanly
-        self._closed = True
+        self.closed = True
         was_open = self.bus.is_open
         with self.bus.patient(PATIENT_MARGIN_S):  # the broadcast went first: now confirm
             errors = self.bus.close(torque_off=True)
