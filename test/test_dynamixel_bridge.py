@@ -20,17 +20,22 @@ from diagnostic_msgs.msg import DiagnosticArray
 from harness import Harness, interrupt_when, subprocess_env
 from lifecycle_msgs.srv import ChangeState, GetState
 from periwave_ros import dynamixel_bridge
+from periwave_ros import rclpy_take
 from periwave_ros.core import bridge_logic as bl
 from periwave_ros.core import control_table as ct
 from periwave_ros.core import params as P
 from periwave_ros.core import realtime
+from periwave_ros.core.bridge import loop as bridge_loop
+from periwave_ros.core.bridge.system import DynamixelSystem
 from periwave_ros.core.dxl_bus import DxlBus, GOAL_RESEND_S, ServoState
 from periwave_ros.core.slow_poll import SlowPoll, SlowRead
 from periwave_ros.core.virtual_bus import VirtualBus
 from periwave_ros.dynamixel_bridge import BridgeStartupError, DynamixelBridgeNode
 import pytest
 from rcl_interfaces.msg import Log
+from rcl_interfaces.srv import GetParameters
 import rclpy
+from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -935,8 +940,16 @@ def test_activate_is_refused_while_a_motor_is_faulted(rig):
 
 
 # -- goals and states --------------------------------------------------------------------------
-def test_goals_reach_the_goal_registers_and_states_come_back(rig):
+# the control thread takes motor_goals on a wait set of its own (rclpy_take), or on public rclpy
+# only (the executor's callback queues for it): both paths
+INTAKE_PATHS = pytest.mark.parametrize('public', [False, True], ids=['raw_take', 'public_rclpy'])
+
+
+@INTAKE_PATHS
+def test_goals_reach_the_goal_registers_and_states_come_back(rig, monkeypatch, public):
+    monkeypatch.setattr(rclpy_take, 'AVAILABLE', not public)
     made = rig(torque_policy='on_start')
+    assert made.node._goal_intake.public == public
     angles = [0.05 * i for i in range(1, 9)]
     made.stream(angles, 0.3)
     made.wait_state('running')
@@ -951,8 +964,10 @@ def test_goals_reach_the_goal_registers_and_states_come_back(rig):
     assert values['state'] == 'RUNNING' and float(values['cycle_time_median_ms']) > 0.0
 
 
-def test_a_goal_is_written_when_it_arrives_not_at_the_next_cycle(rig):
+@INTAKE_PATHS
+def test_a_goal_is_written_when_it_arrives_not_at_the_next_cycle(rig, monkeypatch, public):
     # one cycle a second: a goal sent just after a cycle used to wait ~1 s for the next one
+    monkeypatch.setattr(rclpy_take, 'AVAILABLE', not public)
     made = rig(torque_policy='on_start', control_rate=1.0, bus_watchdog=0.0,
                command_timeout=5.0)
     made.stream([0.0] * 8, 0.3)
@@ -1299,6 +1314,105 @@ def test_a_stalled_bridge_recovers_from_tripped_watchdogs(rig):
         ticks(made, n, 0.2) for n in NAMES], 5, 'goals accepted again')
 
 
+def test_executor_calls_answer_promptly_while_reconnecting_to_silent_servos(rig, tmp_path):
+    # The port is back but the servos are silent (their supply off): each reconnection pings
+    # every servo to its timeouts (about 2.4 s here). The control thread did that under the
+    # BridgeCore lock, which the executor's slow timer takes, so parameter services and
+    # /diagnostics waited seconds behind it (issue 22: 4.9 s for a get_parameters).
+    bus = VirtualBus(IDS, link_path=str(tmp_path / 'u2d2')).start()
+    made = rig(bus=bus, torque_policy='on_start')
+    made.wait_state('holding')
+    client = made.h.probe.create_client(GetParameters, '/dynamixel_bridge/get_parameters')
+    made.h.spin_until(client.service_is_ready, 10, 'get_parameters')
+    made.h.spin_for(0.2)
+    bus.vanish_port()
+    made.wait_state('port_lost')
+    for dxl_id in IDS:
+        bus.set_silent(dxl_id)
+    bus.restore_port()
+    diagnostics, began_s = len(made.diagnostics), time.monotonic()
+    worst = 0.0
+    while 'no answer from motor1 (ID 1)' not in made.node._core.detail:  # one whole attempt
+        assert time.monotonic() < began_s + 15.0, 'no reconnection to the silent servos'
+        began = time.monotonic()
+        future = client.call_async(GetParameters.Request(names=['control_rate']))
+        made.h.spin_until(future.done, 10, 'get_parameters')
+        worst = max(worst, time.monotonic() - began)
+    assert worst < 0.5, f'get_parameters took {worst:.2f} s while reconnecting'
+    took = time.monotonic() - began_s
+    # diagnostics_period 0.2 s: /diagnostics go on through the reconnection
+    assert len(made.diagnostics) - diagnostics >= took / 0.2 / 2, f'{took:.1f} s'
+
+
+def test_a_deactivate_request_during_a_reconnection_leaves_the_node_running(rig, tmp_path):
+    # Back from a lost port with torque off, the control thread deactivated the node itself.
+    # A ~/change_state deactivate that came during the reconnection was in transition then:
+    # the second transition raised in the control thread, which ended the node (issue 22).
+    bus = VirtualBus(IDS, link_path=str(tmp_path / 'u2d2')).start()
+    made = rig(bus=bus, torque_policy='on_start')
+    made.wait_state('holding')
+    client = made.h.probe.create_client(ChangeState, '/dynamixel_bridge/change_state')
+    made.h.spin_until(client.service_is_ready, 10, 'change_state')
+    made.h.spin_for(0.2)
+    bus.vanish_port()
+    made.wait_state('port_lost')
+    request = ChangeState.Request()
+    request.transition.label = 'deactivate'
+    futures = []
+
+    def on_write(wall, dxl_id, address, data):
+        if address == ct.TORQUE_ENABLE.address and not futures:  # the reconnection's torque off
+            futures.append(client.call_async(request))
+
+    bus.add_write_listener(on_write)
+    bus.set_latency(0.003)  # a slower bring-up: the request is in transition before it ends
+    bus.restore_port()
+    made.h.spin_until(lambda: futures and futures[0].done(), 10, 'the deactivate response')
+    assert futures[0].result().success
+    made.wait_state('ready')
+    made.h.spin_for(0.5)  # an error of the control thread would be raised here
+    assert made.node.lifecycle_state == 'inactive'
+    state = made.h.call(GetState, '/dynamixel_bridge/get_state', GetState.Request())
+    assert state.current_state.label == 'inactive'
+    cycles = made.node.stats.cycles
+    made.h.spin_for(0.3)
+    assert made.node.stats.cycles > cycles  # the control cycle runs on
+
+
+def test_a_control_thread_given_up_on_ends_without_running_beside_the_next(rig, monkeypatch):
+    # Stopping the cycle waits CONTROL_THREAD_JOIN_S for the control thread. One still running
+    # then (stalled) waited for its next deadline on the stop event of the thread started after
+    # it, not on its own: two control threads ran (issue 22).
+    monkeypatch.setattr(bridge_loop, 'CONTROL_THREAD_JOIN_S', 0.05)
+    made = rig(control_rate=1.0, bus_watchdog=0.0)  # a period of 1 s: the old thread's wait
+    made.wait_state('ready')
+    old = made.node.control_loop.thread
+    stalled, release = threading.Event(), threading.Event()
+    apply = realtime.apply_thread_priority
+
+    def stalling(priority, started_with=None):
+        if threading.current_thread() is old:
+            stalled.set()
+            release.wait(10.0)
+        return apply(priority, started_with)
+
+    monkeypatch.setattr(realtime, 'apply_thread_priority', stalling)
+    assert made.h.set_params('dynamixel_bridge', control_thread_priority=1)[0].successful
+    made.h.spin_until(stalled.is_set, 5, 'the control thread stalled')
+    try:
+        assert made.node.trigger_cleanup() == TransitionCallbackReturn.SUCCESS  # gives up on it
+        assert made.node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert made.node.control_loop.thread is not old
+    finally:
+        release.set()
+    old.join(timeout=0.5)
+    assert not old.is_alive(), 'the old control thread runs beside the new one'
+    made.wait_state('ready')
+    cycles = made.node.stats.cycles
+    made.h.spin_for(1.5)
+    assert made.node.stats.cycles > cycles  # the new one runs
+
+
 # -- services ----------------------------------------------------------------------------------
 def test_emergency_stop_and_enable_torque(rig):
     made = rig(torque_policy='on_start')
@@ -1465,7 +1579,7 @@ def test_control_thread_priority_is_applied_live_and_said_in_the_diagnostics(rig
     made.wait_state('holding')
 
     def control_thread():
-        tid = made.node._cycle_thread.native_id
+        tid = made.node.control_loop.thread.native_id
         return os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
 
     def diagnosed(text):
@@ -1553,14 +1667,14 @@ def test_startup_refusal_exits_with_status_2(tmp_path):
 
 def test_torque_off_after_an_exception(tmp_path, monkeypatch):
     with VirtualBus(IDS) as bus:
-        original = DynamixelBridgeNode._on_cycle
+        original = DynamixelSystem.cycle
 
-        def failing_cycle(node):
-            original(node)
+        def failing_cycle(system, early):
+            original(system, early)
             if all(bus.axis(i).register(ct.TORQUE_ENABLE) for i in IDS):
                 raise RuntimeError('a bug in a callback')
 
-        monkeypatch.setattr(DynamixelBridgeNode, '_on_cycle', failing_cycle)
+        monkeypatch.setattr(DynamixelSystem, 'cycle', failing_cycle)
         with pytest.raises(RuntimeError, match='a bug in a callback'):
             dynamixel_bridge.main(bridge_args(bus, tmp_path))
         assert not rclpy.ok()
