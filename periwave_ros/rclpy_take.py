@@ -10,7 +10,7 @@ subscriptions every 5 ms). Both need ``Subscription.handle.take_message`` and rc
 :data:`AVAILABLE` is false where this rclpy lacks them (checked at import, by name) or where the
 environment sets ``PERIWAVE_PUBLIC_RCLPY=1``; the callers then use public rclpy only
 (subscription callbacks run by an executor, with their ``MessageInfo``), at the cost measured in
-the README ("Public rclpy only").
+docs/bridge.md ("Public rclpy only").
 """
 
 import os
