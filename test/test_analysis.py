@@ -18,7 +18,7 @@ import subprocess
 import sys
 
 import numpy as np
-from periwave_ros.core import analysis, mocap
+from periwave_ros.core import analysis, mocap, quality, stats
 from periwave_ros.core import protocol as proto
 from periwave_ros.core.bag import BagWriter, parameter_snapshot
 from periwave_ros.core.gait import GaitGenerator, SlewLimits, WaveParams
@@ -91,19 +91,28 @@ def pose_stream(gait, rate=120.0, start_offset=0.003, until=None):
     return times, np.array(positions), np.array(quats)
 
 
-def write_bag(path, gait, poses=None, *, record=None, snapshot=None):
+SNAPSHOT = {'a_vert_deg': 35.0, 'delta_l': 0.01, 'phi': 3 * math.pi / 2, 'k': 1.0,
+            'frequency': FREQUENCY, 'l_ext': 0.015, 'cycles': CYCLES, 'ramp_time': 1.0}
+
+
+def write_bag(path, gait, poses=None, *, record=None, snapshot=None, extra=()):
+    """Write a trial_runner-style bag; ``extra``: (topic, type, [(t, message)]) to add."""
     from geometry_msgs.msg import PoseStamped
     from rclpy import serialization
     from sensor_msgs.msg import JointState
     t_g, cycle, phase, envelope, rate, _ = gait
     with BagWriter(path) as writer:
-        writer.write_metadata('trial', record or {})
-        writer.write_metadata(*parameter_snapshot('/gait_generator', snapshot or {
-            'a_vert_deg': 35.0, 'delta_l': 0.01, 'phi': 3 * math.pi / 2, 'k': 1.0,
-            'frequency': FREQUENCY, 'l_ext': 0.015, 'cycles': CYCLES, 'ramp_time': 1.0},
-            time_ns=int(T0 * 1e9)))
+        if record != {}:
+            writer.write_metadata('trial', record or {})
+        snapshot = SNAPSHOT if snapshot is None else snapshot
+        if snapshot:
+            writer.write_metadata(*parameter_snapshot('/gait_generator', snapshot,
+                                                      time_ns=int(T0 * 1e9)))
         writer.add_topic('/gait_phase', 'sensor_msgs/msg/JointState')
         messages = []
+        for topic, type_name, stream in extra:
+            writer.add_topic(topic, type_name)
+            messages += [(t, topic, serialization.serialize_message(m)) for t, m in stream]
         for i in range(len(t_g)):
             msg = JointState(name=['wave_phase', 'cycle_index', 'envelope'],
                              position=[phase[i], cycle[i], envelope[i]],
@@ -219,11 +228,12 @@ def test_exclusions_name_the_reason(tmp_path, gait):
         'aborted': (record_for(status='aborted', abort_reason='bridge_state fault'), poses,
                     'aborted: bridge_state fault'),
         'nopose': (record_for(), None, 'no pose on /mocap/pose'),
-        'norecord': ({}, poses, 'no trial record'),
+        'norecord': ({}, poses, 'no setting: no trial record'),
         'nooutcome': (record_for(outcome_kind='success_failure'), poses, 'no outcome'),
     }
     for name, (record, stream, reason) in cases.items():
-        result = analysis.analyze_bag(write_bag(tmp_path / name, gait, stream, record=record))
+        result = analysis.analyze_bag(write_bag(tmp_path / name, gait, stream, record=record,
+                                                snapshot={} if not record else None))
         assert reason in result.excluded, (name, result.excluded)
 
 
@@ -307,3 +317,372 @@ def test_figures_in_the_paper_forms(tmp_path):
     # the ratio: (0.105 - 0.055) BL/cyc x 0.75 m / 0.01 m = 3.75 at both amplitudes
     assert [r.ratio for r in written['ratios'] if r.experiment == 'amplitude_sweep'] == \
         pytest.approx([3.75, 3.75])
+
+
+# -- only measurements count (issue 19) ----------------------------------------------------
+
+def _index_after(times, time):
+    return int(np.searchsorted(times, time))
+
+
+def test_a_5_m_single_sample_spike_is_removed_and_counted(tmp_path, gait):
+    # one pose 5 m off, right after the last counted boundary (a swapped marker): it used to
+    # be interpolated into the end position
+    times, positions, quats = pose_stream(gait)
+    boundaries = analysis.cycle_boundaries(*gait[:5])
+    spike = _index_after(times, boundaries[CYCLES])
+    positions = positions.copy()
+    positions[spike] += [5.0, 0.0, 0.0]
+    bag = write_bag(tmp_path / 'b', gait, (times, positions, quats), record=record_for())
+    result = analysis.analyze_bag(bag)
+    assert not result.excluded, result.excluded
+    assert result.speed == pytest.approx(KNOWN, rel=0.03)
+    assert result.pose_check.removed == 1
+    assert 'spike of 1 sample(s), 5 m off' in result.pose_check.summary()
+
+
+def test_a_persistent_0_5_m_jump_excludes_the_trial_with_the_reason(tmp_path, gait):
+    # from the middle of cycle 1 on, every pose is 0.5 m to the side (a re-assigned marker)
+    times, positions, quats = pose_stream(gait)
+    boundaries = analysis.cycle_boundaries(*gait[:5])
+    jump = _index_after(times, boundaries[1] + 0.5 / FREQUENCY)
+    positions = positions.copy()
+    positions[jump:] += [0.0, 0.5, 0.0]
+    bag = write_bag(tmp_path / 'b', gait, (times, positions, quats), record=record_for())
+    result = analysis.analyze_bag(bag)
+    assert result.excluded.startswith('pose: persistent pose jump'), result.excluded
+    assert '0.5 m' in result.excluded and result.motion is None
+
+
+def _flip(quats, index, end=None):
+    out = quats.copy()
+    for i in range(index, end if end is not None else len(out)):
+        out[i] = mocap.yaw_quaternion(math.atan2(2 * out[i][3] * out[i][2],
+                                                 1 - 2 * out[i][2] ** 2) + math.pi)
+    return out
+
+
+@pytest.mark.parametrize('case, removed, reason', [
+    # an orientation flipped by 180 degrees for one sample: a spike
+    ('flip_once', 1, ''),
+    # the rigid body re-fitted upside down for good: a persistent jump
+    ('flip_for_good', None, 'persistent pose jump'),
+    # samples that are not a number (a lost rigid body sends NaN): removed, counted
+    ('nan', 3, ''),
+    # a spike on every 10th sample: 10 % removed, above the 5 % bound
+    ('many_spikes', None, 'above --max-removed 5 %'),
+    # the sign of a quaternion is not a flip (q and -q are the same orientation)
+    ('negated_quaternion', 0, ''),
+])
+def test_pose_checks(tmp_path, gait, case, removed, reason):
+    times, positions, quats = pose_stream(gait)
+    positions, quats = positions.copy(), quats.copy()
+    boundaries = analysis.cycle_boundaries(*gait[:5])
+    middle = _index_after(times, boundaries[1] + 0.3 / FREQUENCY)
+    if case == 'flip_once':
+        quats = _flip(quats, middle, middle + 1)
+    elif case == 'flip_for_good':
+        quats = _flip(quats, middle)
+    elif case == 'nan':
+        positions[middle:middle + 3] = math.nan
+    elif case == 'many_spikes':
+        first = _index_after(times, boundaries[0])
+        positions[first:_index_after(times, boundaries[CYCLES]):10] += [0.0, 0.0, 1.0]
+    elif case == 'negated_quaternion':
+        quats[middle:] *= -1.0
+    bag = write_bag(tmp_path / 'b', gait, (times, positions, quats), record=record_for())
+    result = analysis.analyze_bag(bag)
+    if reason:
+        assert reason in result.excluded, result.excluded
+    else:
+        assert not result.excluded, result.excluded
+        assert result.pose_check.removed == removed
+        assert result.speed == pytest.approx(KNOWN, rel=0.01)
+
+
+def test_pose_bounds_derive_from_the_gait_and_the_body():
+    bounds = quality.PoseBounds().resolved(0.75, 1.0)
+    assert bounds.max_speed == pytest.approx(quality.SPEED_BOUND_BL_PER_CYCLE * 0.75)
+    assert bounds.max_turn_rate == pytest.approx(2 * math.pi)
+    slow = quality.PoseBounds().resolved(0.75, 0.025)  # the paper's 1/(2 pi) rad/s ... floors
+    assert (slow.max_speed, slow.max_turn_rate) == (quality.FALL_SPEED_M_S, math.pi)
+    assert quality.PoseBounds(max_speed=0.3).resolved(0.75, 1.0).max_speed == 0.3
+
+
+def _joint_states(times, values, names):
+    from sensor_msgs.msg import JointState
+    out = []
+    for t, row in zip(times, values):
+        msg = JointState(name=list(names), position=[float(v) for v in row])
+        msg.header.stamp.sec, ns = divmod(int(round(t * 1e9)), 1_000_000_000)
+        msg.header.stamp.nanosec = ns
+        out.append((t, msg))
+    return out
+
+
+@pytest.mark.parametrize('offset_rad, excluded', [
+    (0.02, ''),                                   # servos follow: reported, counted
+    (0.3, 'servos did not follow'),              # joint2 0.3 rad off: not this setting
+])
+def test_tracking_quality_flags_servos_that_did_not_follow(tmp_path, gait, offset_rad,
+                                                           excluded):
+    t_g = gait[0]
+    names = ['joint1_pitch', 'joint2_pitch', 'joint1_length', 'joint2_length']
+    targets = np.column_stack([0.5 * np.sin(gait[5]), 0.5 * np.sin(gait[5] - 1.0),
+                               0.015 + 0.01 * np.sin(gait[5]), np.full(len(t_g), 0.015)])
+    t_m = t_g[::2] + 0.001
+    measured = np.column_stack([np.interp(t_m, t_g, targets[:, i]) for i in range(4)])
+    measured[:, 1] += offset_rad
+    extra = [('/joint_targets', 'sensor_msgs/msg/JointState',
+              _joint_states(t_g, targets, names)),
+             ('/joint_states', 'sensor_msgs/msg/JointState', _joint_states(t_m, measured, names))]
+    bag = write_bag(tmp_path / 'b', gait, pose_stream(gait), record=record_for(), extra=extra)
+    result = analysis.analyze_bag(bag)
+    assert result.tracking.rms['joint2_pitch'] == pytest.approx(offset_rad, rel=0.05)
+    assert result.tracking.rms['joint1_length'] < 1e-4
+    if excluded:
+        assert excluded in result.excluded and 'joint2_pitch RMS 0.3 rad' in result.excluded
+    else:
+        assert not result.excluded, result.excluded
+
+
+@pytest.mark.parametrize('factor, excluded', [(1.0, False), (0.6, True)])
+def test_a_twin_trial_that_fell_behind_real_time_is_excluded_with_the_factor(
+        tmp_path, gait, factor, excluded):
+    from std_msgs.msg import Float64
+    stream = [(t, Float64(data=factor)) for t in np.arange(gait[0][0], gait[0][-1], 1.0)]
+    extra = [('/twin/real_time_factor', 'std_msgs/msg/Float64', stream)]
+    bag = write_bag(tmp_path / 'b', gait, pose_stream(gait), record=record_for(), extra=extra)
+    result = analysis.analyze_bag(bag)
+    assert result.real_time_factor[0] == pytest.approx(factor)
+    if excluded:
+        assert 'the twin fell behind real time: real-time factor 0.600' in result.excluded
+    else:
+        assert not result.excluded, result.excluded
+
+
+# -- tables every tool reads, settings never pooled silently -------------------------------
+
+def test_both_csvs_read_by_pandas_with_the_header_as_columns(tmp_path, gait):
+    pandas = pytest.importorskip('pandas')  # a test dependency (requirements.txt)
+    bags = tmp_path / 'bags'
+    poses = pose_stream(gait)
+    write_bag(bags / 'b1', gait, poses, record=record_for(1))
+    write_bag(bags / 'b2', gait, poses, record=record_for(2))
+    write_bag(bags / 'b3', gait, poses, record=record_for(3, status='aborted',
+                                                          abort_reason='estop'))
+    out = tmp_path / 'out'
+    assert analyze_main([str(bags), '--out', str(out), '--no-figures']) == 0
+    for name, rows, first in (('trials', 3, 'bag'), ('summary', 1, 'experiment')):
+        frame = pandas.read_csv(out / f'{name}.csv')
+        assert frame.columns[0] == first and frame.shape[0] == rows  # the header, not a '#'
+        schema = json.loads((out / f'{name}.schema.json').read_text())
+        fields = {f['name']: f['type'] for f in schema['fields']}
+        assert list(frame.columns) == list(fields)
+        assert frame.shape == (rows, len(fields))
+        for column, kind in fields.items():
+            if kind in ('number', 'integer') and frame[column].notna().any():
+                assert pandas.api.types.is_numeric_dtype(frame[column]), (name, column)
+    trials = pandas.read_csv(out / 'trials.csv')
+    assert trials['speed_bl_per_cycle'].dtype == np.float64
+    assert trials['speed_bl_per_cycle'].iloc[0] == pytest.approx(KNOWN, rel=0.01)
+    assert trials['excluded'].iloc[2] == 'aborted: estop'
+    summary = pandas.read_csv(out / 'summary.csv')
+    assert summary['n'].dtype == np.int64 and summary['n'].tolist() == [2]
+    package = json.loads((out / 'datapackage.json').read_text())
+    assert [r['path'] for r in package['resources']] == ['trials.csv', 'summary.csv']
+
+
+def test_two_sessions_with_a_vert_35_and_30_give_two_rows(tmp_path, gait):
+    # the same protocol name and grid value, fixed A_vert 35 in one session and 30 in the other
+    bags = tmp_path / 'bags'
+    poses = pose_stream(gait)
+    for index, a_vert in enumerate((35.0, 35.0, 30.0), start=1):
+        write_bag(bags / f'b{index}', gait, poses, record=record_for(index),
+                  snapshot=dict(SNAPSHOT, a_vert_deg=a_vert))
+    results = [analysis.analyze_bag(b) for b in analysis.find_bags([str(bags)])]
+    rows = analysis.summary_rows(analysis.summarize(results), [])
+    assert sorted((float(r['a_vert_deg']), r['n']) for r in rows) == [(30.0, 1), (35.0, 2)]
+    pooled = analysis.summarize(results, pool=['a_vert_deg'])
+    assert len(pooled) == 1 and pooled[0].params['a_vert_deg'] == [35.0, 30.0]
+    out = tmp_path / 'out'
+    assert analyze_main([str(bags), '--out', str(out), '--no-figures']) == 0
+    summary = list(csv.DictReader(open(out / 'summary.csv')))
+    assert sorted(json.loads(r['setting'])['a_vert_deg'] for r in summary) == [30.0, 35.0]
+    assert 'split by every parameter that differs between the bags: a_vert_deg (35/30)' in \
+        (out / 'report.md').read_text()
+
+
+# -- the paper's statistics --------------------------------------------------------------
+
+def test_statistics_interval_welch_wilson_and_bootstrap():
+    trials = (summary_of('amplitude_sweep', 35.0, 0.01, [0.10, 0.12, 0.14])
+              + summary_of('amplitude_sweep', 35.0, 0.0, [0.05, 0.05, 0.08]))
+    summaries = analysis.summarize(trials)
+    with_p = next(s for s in summaries if s.value('delta_l') == 0.01)
+    d = with_p.description
+    # mean +- t(0.975, 2) x 0.02 / sqrt(3), t(0.975, 2) = 4.302653
+    assert (d.ci_low, d.ci_high) == pytest.approx((0.12 - 0.0496827, 0.12 + 0.0496827),
+                                                  abs=1e-6)
+    [ratio] = analysis.peristalsis_ratios(summaries)
+    test = ratio.welch
+    # Welch by hand: s1^2 = 4e-4, s2^2 = 3e-4, se = sqrt((4e-4 + 3e-4) / 3)
+    se = math.sqrt(7e-4 / 3)
+    assert test.t == pytest.approx(0.06 / se)
+    assert test.df == pytest.approx((7e-4 / 3) ** 2 / ((4e-4 / 3) ** 2 / 2 + (3e-4 / 3) ** 2 / 2))
+    assert 0.01 < test.p < 0.05
+    assert test.hedges_g == pytest.approx(0.06 / math.sqrt(3.5e-4) * (1 - 3 / (4 * 6 - 9)))
+    low, high = ratio.ratio_interval
+    assert low < ratio.ratio < high and low > 0  # with peristalsis faster in every resample
+    assert stats.wilson(3, 4) == pytest.approx((0.3006418, 0.9544127), abs=1e-6)
+    row = next(r for r in analysis.summary_rows(summaries, [ratio]) if r['delta_l'] == '0.01')
+    assert float(row['welch_p']) == pytest.approx(test.p, rel=1e-5)
+    assert float(row['peristalsis_ratio_ci95_low']) == pytest.approx(low, rel=1e-5)
+
+
+# -- any rosbag2 bag ---------------------------------------------------------------------
+
+def write_rosbags_bag(path, gait, poses, parameters):
+    """Write a rosbag2-layout bag with rosbags' own writer (not ours): pose, phase, events."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import get_typestore, Stores
+    store = get_typestore(Stores.ROS2_JAZZY)
+    types = store.types
+    time_msg = types['builtin_interfaces/msg/Time']
+
+    def stamp(t):
+        sec, ns = divmod(int(round(t * 1e9)), 1_000_000_000)
+        return time_msg(sec=sec, nanosec=ns)
+
+    messages = []
+    t_g, cycle, phase, envelope, rate, _ = gait
+    for i in range(len(t_g)):
+        msg = types['sensor_msgs/msg/JointState'](
+            header=types['std_msgs/msg/Header'](stamp=stamp(t_g[i]), frame_id=''),
+            name=['wave_phase', 'cycle_index', 'envelope'],
+            position=np.array([phase[i], cycle[i], envelope[i]]),
+            velocity=np.array([rate[i], 0.0, 0.0]), effort=np.zeros(0))
+        messages.append((t_g[i], '/robot/gait_phase', msg))
+    for t, p, q in zip(*poses):
+        msg = types['geometry_msgs/msg/PoseStamped'](
+            header=types['std_msgs/msg/Header'](stamp=stamp(t), frame_id='world'),
+            pose=types['geometry_msgs/msg/Pose'](
+                position=types['geometry_msgs/msg/Point'](x=p[0], y=p[1], z=p[2]),
+                orientation=types['geometry_msgs/msg/Quaternion'](x=q[0], y=q[1], z=q[2],
+                                                                  w=q[3])))
+        messages.append((t, '/vrpn/robot/pose', msg))
+    value_type = types['rcl_interfaces/msg/ParameterValue']
+
+    def value(v):
+        empty = {'bool_value': False, 'integer_value': 0, 'double_value': 0.0,
+                 'string_value': '', 'byte_array_value': np.zeros(0, np.uint8),
+                 'bool_array_value': np.zeros(0, bool),
+                 'integer_array_value': np.zeros(0, np.int64),
+                 'double_array_value': np.zeros(0), 'string_array_value': []}
+        if isinstance(v, int):
+            return value_type(type=2, **dict(empty, integer_value=v))
+        return value_type(type=3, **dict(empty, double_value=float(v)))
+
+    event = types['rcl_interfaces/msg/ParameterEvent'](
+        stamp=stamp(T0), node='/robot/gait_generator',
+        new_parameters=[types['rcl_interfaces/msg/Parameter'](name=k, value=value(v))
+                        for k, v in parameters.items()],
+        changed_parameters=[], deleted_parameters=[])
+    messages.append((T0, '/parameter_events', event))
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connections = {}
+        for topic, type_name in (('/robot/gait_phase', 'sensor_msgs/msg/JointState'),
+                                 ('/vrpn/robot/pose', 'geometry_msgs/msg/PoseStamped'),
+                                 ('/parameter_events', 'rcl_interfaces/msg/ParameterEvent')):
+            connections[topic] = writer.add_connection(topic, type_name, typestore=store)
+        for t, topic, msg in sorted(messages, key=lambda m: m[0]):
+            writer.write(connections[topic], int(round(t * 1e9)),
+                         store.serialize_cdr(msg, msg.__msgtype__))
+    return path
+
+
+def test_a_rosbag2_bag_written_by_rosbags_is_analysed_to_its_known_speed(tmp_path, gait):
+    parameters = dict(SNAPSHOT, cycles=CYCLES)
+    bag = write_rosbags_bag(tmp_path / 'rosbag2_2026_01_01-00_00_00', gait, pose_stream(gait),
+                            parameters)
+    result = analysis.analyze_bag(bag)
+    assert not result.excluded, result.excluded
+    assert result.params['a_vert_deg'] == 35.0 and result.params['cycles'] == CYCLES
+    assert result.motion.cycles_counted == CYCLES
+    assert result.speed == pytest.approx(KNOWN, rel=0.01)
+    # a bag without the gait parameters: the setting by hand
+    bare = write_rosbags_bag(tmp_path / 'bare', gait, pose_stream(gait), {})
+    assert analysis.analyze_bag(bare).excluded.startswith('no setting')
+    out = tmp_path / 'out'
+    assert analyze_main([str(bare), '--out', str(out), '--no-figures', '--setting',
+                         'a_vert_deg=30', '--setting', f'cycles={CYCLES}',
+                         '--setting', 'terrain=flat']) == 0
+    [row] = list(csv.DictReader(open(out / 'trials.csv')))
+    assert float(row['a_vert_deg']) == 30.0 and row['cycles_counted'] == str(CYCLES)
+    assert float(row['speed_bl_per_cycle']) == pytest.approx(KNOWN, rel=0.01)
+    assert json.loads(row['setting'])['terrain'] == 'flat'
+
+
+# -- bad arguments fail before the work; no matplotlib, no figures -----------------------
+
+def analyze_main(argv):
+    from periwave_ros import analyze
+    return analyze.main(argv)
+
+
+@pytest.mark.parametrize('case, option', [
+    ('out_is_a_file', '--out'),
+    ('out_under_a_file', '--out'),
+    ('out_read_only', '--out'),
+    ('--max-gap=-1', '--max-gap = -1: must be above 0 s'),
+    ('--max-gap=nan', '--max-gap = nan: must be a finite number'),
+    ('--max-speed=0', '--max-speed = 0: must be above 0 m/s'),
+    ('--max-removed=2', '--max-removed = 2: must be at most 1'),
+    ('--min-real-time-factor=-0.5', '--min-real-time-factor'),
+    ('--pose-jitter=inf', '--pose-jitter = inf'),
+])
+def test_bad_arguments_fail_before_the_work_with_one_line_and_status_2(
+        tmp_path, gait, capsys, case, option):
+    bag = write_bag(tmp_path / 'b', gait, pose_stream(gait), record=record_for())
+    out = tmp_path / 'out'
+    extra = []
+    if case == 'out_is_a_file':
+        out.write_text('x')
+    elif case == 'out_under_a_file':
+        (tmp_path / 'file').write_text('x')
+        out = tmp_path / 'file' / 'out'
+    elif case == 'out_read_only':
+        if os.geteuid() == 0:  # root writes into a mode 0555 directory: use a read-only fs
+            out = '/proc/periwave_analyze_out'
+        else:
+            (tmp_path / 'ro').mkdir(mode=0o555)
+            out = tmp_path / 'ro' / 'out'
+    else:
+        extra = [case]
+    capsys.readouterr()
+    assert analyze_main([str(bag), '--out', str(out)] + extra) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and option in lines[0], captured.err
+    assert '[1/1]' not in captured.out  # refused before any bag was read
+
+
+def test_without_matplotlib_the_csvs_are_written_and_one_line_says_how_to_install(
+        tmp_path, gait):
+    bag = write_bag(tmp_path / 'b', gait, pose_stream(gait), record=record_for())
+    hidden = tmp_path / 'hidden' / 'matplotlib'
+    hidden.mkdir(parents=True)
+    (hidden / '__init__.py').write_text("raise ImportError('matplotlib hidden by the test')\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(tmp_path / 'hidden'), ROOT, os.environ.get('PYTHONPATH', '')]))
+    out = tmp_path / 'out'
+    done = subprocess.run([sys.executable, '-m', 'periwave_ros.analyze', str(bag), '--out',
+                           str(out)], capture_output=True, text=True, timeout=120, cwd=ROOT,
+                          env=env)
+    assert done.returncode == 0, done.stderr
+    assert 'Traceback' not in done.stderr
+    notes = [line for line in done.stderr.splitlines() if 'matplotlib' in line]
+    assert len(notes) == 1 and 'pip install matplotlib' in notes[0], done.stderr
+    assert (out / 'trials.csv').exists() and (out / 'summary.csv').exists()
+    assert not list(out.glob('*.png'))
+    assert 'figures skipped' in (out / 'report.md').read_text()

@@ -27,14 +27,14 @@ Nothing here imports rclpy; figures use matplotlib's Agg backend.
 """
 
 import csv
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import json
 import math
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
-from periwave_ros.core import mocap
+from periwave_ros.core import mocap, quality, stats
 from periwave_ros.core.bag import BagError, open_bag, parameter_timeline, to_arrays
 from periwave_ros.core.bag import TRIAL_METADATA_NAME
 from periwave_ros.core.mocap import heading, MocapError, PoseTrack
@@ -153,6 +153,11 @@ class TrialResult:
     motion: Optional[Motion] = None
     body_length: float = DEFAULT_BODY_LENGTH
     excluded: str = ''
+    pose_check: Optional[quality.PoseCheck] = None
+    tracking: Optional[quality.TrackingQuality] = None
+    real_time_factor: Tuple[float, float] = (math.nan, math.nan)  # twin: mean, lowest
+    manual_setting: Dict[str, Any] = field(default_factory=dict)  # --setting key=value
+    notes: List[str] = field(default_factory=list)
 
     @property
     def protocol(self) -> str:
@@ -166,11 +171,12 @@ class TrialResult:
 
     @property
     def setting(self) -> Dict[str, Any]:
-        """Return the requested setting of the trial record."""
+        """Return the requested setting of the trial record (or the one given by hand)."""
         try:
-            return json.loads(self.record.get('setting', '{}'))
+            setting = json.loads(self.record.get('setting', '{}'))
         except ValueError:
-            return {}
+            setting = {}
+        return {**self.manual_setting, **setting} if isinstance(setting, dict) else {}
 
     @property
     def speed(self) -> float:
@@ -232,43 +238,97 @@ def parameters_at(changes, node: str, time_ns: int) -> Tuple[Dict[str, Any], Dic
     return at, end
 
 
+@dataclass(frozen=True)
+class Limits:
+    """What counts as a measurement (see :mod:`periwave_ros.core.quality`)."""
+
+    pose: quality.PoseBounds = quality.PoseBounds()
+    max_tracking_error_rad: float = quality.DEFAULT_MAX_TRACKING_ERROR_RAD
+    max_tracking_error_m: float = quality.DEFAULT_MAX_TRACKING_ERROR_M
+    min_real_time_factor: float = quality.DEFAULT_MIN_REAL_TIME_FACTOR
+
+
+def _topic(topics, name: str, type_name: str) -> Optional[str]:
+    """Return the topic whose last name component is ``name`` (and of that type), or None."""
+    exact = '/' + name
+    if exact in topics and topics[exact].type_name == type_name:
+        return exact
+    return next((t for t, info in sorted(topics.items())
+                 if t.rstrip('/').rsplit('/', 1)[-1] == name and info.type_name == type_name),
+                None)
+
+
+def _gait_node(changes) -> str:
+    """Return the gait_generator's node name in the parameter timeline (any namespace)."""
+    nodes = sorted({c.node for c in changes})
+    if GAIT_NODE in nodes:
+        return GAIT_NODE
+    return next((n for n in nodes if n.rstrip('/').rsplit('/', 1)[-1] == 'gait_generator'),
+                GAIT_NODE)
+
+
+def _apply_manual_setting(result: TrialResult, setting: Dict[str, Any]) -> None:
+    """Fill in the parameters the bag does not record from ``--setting``; note conflicts."""
+    result.manual_setting = dict(setting)
+    for name, value in setting.items():
+        if name not in REPORTED:
+            continue
+        recorded = result.params.get(name)
+        if recorded is None:
+            result.params[name] = value
+        elif _round(recorded) != _round(value):
+            result.notes.append(f'--setting {name}={_short(value)} not used: the bag records '
+                                f'{name}={_short(recorded)}')
+
+
 def analyze_bag(path, *, clock: str = 'stamp', max_gap: float = DEFAULT_MAX_GAP,
                 tracks: Sequence[PoseTrack] = (),
-                body_length: Optional[float] = None) -> TrialResult:
+                body_length: Optional[float] = None, limits: Optional[Limits] = None,
+                setting: Optional[Dict[str, Any]] = None,
+                pose_topic: Optional[str] = None) -> TrialResult:
     """
-    Analyse one trial bag; never raises for a bad trial (it comes back ``excluded``).
+    Analyse one bag; never raises for a bad trial (it comes back ``excluded``).
 
-    ``tracks``: poses from outside the bag (Motive CSV); used when the bag has none.
+    A bag of ``trial_runner`` carries a trial record; any other rosbag2 bag with the pose and
+    ``gait_phase`` is analysed too, its setting taken from the gait_generator's parameters in
+    the bag (``/parameter_events``) and from ``setting`` (``--setting key=value``) for what
+    the bag does not record. ``tracks``: poses from outside the bag (Motive CSV); used when the
+    bag has none. ``limits``: what counts as a measurement; its ``max_gap`` is ``max_gap``.
     """
     path = Path(path)
+    limits = limits or Limits()
+    bounds = replace(limits.pose, max_gap=max_gap)
     try:
         with open_bag(path) as reader:
             record = dict(reader.metadata().get(TRIAL_METADATA_NAME, {}))
-            clean = reader.has_metadata_yaml and not reader.truncated
+            clean = (reader.has_metadata_yaml or path.is_file()) and not reader.truncated
             topics = reader.topics()
     except BagError as error:
         return TrialResult(str(path), {}, {}, excluded=f'unreadable bag: {error}')
     length = body_length or _float(record.get('body_length'), DEFAULT_BODY_LENGTH)
     result = TrialResult(str(path), record, {}, body_length=length)
     changes = parameter_timeline(path)
-    phase_topic = next((name for name, info in topics.items()
-                        if name.rstrip('/').endswith('gait_phase')
-                        and info.type_name == 'sensor_msgs/msg/JointState'), None)
+    gait_node = _gait_node(changes)
+    phase_topic = _topic(topics, 'gait_phase', 'sensor_msgs/msg/JointState')
     if record.get('status') == 'aborted':
         result.excluded = f'aborted: {record.get("abort_reason") or "no reason given"}'
-    elif not record:
-        result.excluded = 'no trial record (not a trial_runner bag)'
     elif not clean:
         result.excluded = 'the bag did not close cleanly (no metadata.yaml or truncated)'
     elif phase_topic is None:
         result.excluded = 'no gait_phase in the bag'
     if phase_topic is None:
-        result.params, _ = parameters_at(changes, GAIT_NODE, 2 ** 62)
+        result.params, _ = parameters_at(changes, gait_node, 2 ** 62)
+        _apply_manual_setting(result, setting or {})
         return result
-    wanted_pose = record.get('mocap_topic') or '/mocap/pose'
-    pose_topic = wanted_pose if wanted_pose in topics else next(
-        (n for n, i in topics.items() if i.type_name == 'geometry_msgs/msg/PoseStamped'), None)
-    tables = to_arrays(path, [phase_topic] + ([pose_topic] if pose_topic else []))
+    wanted_pose = pose_topic or record.get('mocap_topic') or '/mocap/pose'
+    if pose_topic is None and wanted_pose not in topics:
+        wanted_pose = next((n for n, i in sorted(topics.items())
+                            if i.type_name == 'geometry_msgs/msg/PoseStamped'), wanted_pose)
+    found_pose = wanted_pose if wanted_pose in topics else None
+    extra = [_topic(topics, 'joint_targets', 'sensor_msgs/msg/JointState'),
+             _topic(topics, 'joint_states', 'sensor_msgs/msg/JointState'),
+             _topic(topics, 'real_time_factor', 'std_msgs/msg/Float64')]
+    tables = to_arrays(path, [phase_topic] + [t for t in [found_pose] + extra if t])
     phase = tables[phase_topic]
     t = phase['t'] if clock == 'stamp' else phase['log_time'].astype(np.float64) / 1e9
     try:
@@ -276,20 +336,29 @@ def analyze_bag(path, *, clock: str = 'stamp', max_gap: float = DEFAULT_MAX_GAP,
                                       phase['wave_phase.position'], phase['envelope.position'],
                                       phase['wave_phase.velocity'])
     except (AnalysisError, KeyError) as error:
-        result.params, _ = parameters_at(changes, GAIT_NODE, 2 ** 62)
+        result.params, _ = parameters_at(changes, gait_node, 2 ** 62)
+        _apply_manual_setting(result, setting or {})
         result.excluded = result.excluded or f'gait_phase: {error}'
         return result
     start_log = _log_time_at(phase, t, boundaries[0])
-    result.params, end = parameters_at(changes, GAIT_NODE, start_log)
+    result.params, end = parameters_at(changes, gait_node, start_log)
+    _apply_manual_setting(result, setting or {})
+    if not record and not result.params and not setting:
+        result.excluded = result.excluded or (
+            'no setting: no trial record, no gait_generator parameters in the bag '
+            '(/parameter_events) and no --setting key=value')
     end_log = _log_time_at(phase, t, boundaries[-1])
     result.changed = sorted(
-        c.name for c in {c.name: c for c in changes if c.node == GAIT_NODE
+        c.name for c in {c.name: c for c in changes if c.node == gait_node
                          and start_log < c.log_time_ns <= end_log and c.source == 'changed'
                          and c.name in REPORTED}.values())
-    cycles = int(result.params.get('cycles') or _float(record.get('cycles'), 0))
+    cycles = int(_float(result.params.get('cycles'), 0) or _float(record.get('cycles'), 0))
+    if cycles <= 0:
+        result.notes.append('the number of commanded cycles is not in the bag: every whole '
+                            'cycle in gait_phase counted (the ramp-out included)')
     track = None
-    if pose_topic is not None:
-        track = mocap.from_columns(tables[pose_topic], clock=clock, source=pose_topic)
+    if found_pose is not None:
+        track = mocap.from_columns(tables[found_pose], clock=clock, source=found_pose)
     else:
         for candidate in tracks:
             window = candidate.window(boundaries[0] - 1.0, boundaries[-1] + 1.0)
@@ -301,14 +370,61 @@ def analyze_bag(path, *, clock: str = 'stamp', max_gap: float = DEFAULT_MAX_GAP,
             f'no pose on {wanted_pose} (geometry_msgs/msg/PoseStamped) and no external track '
             'covering the trial')
         return result
+    usable = boundaries[:cycles + 1] if cycles > 0 else boundaries
+    frequency = _float(result.params.get('frequency'), math.nan)
+    resolved = bounds.resolved(length, frequency if math.isfinite(frequency) else None)
+    result.pose_check = quality.check_pose(track, usable[0], usable[-1], resolved)
+    if result.pose_check.excluded:
+        result.excluded = result.excluded or f'pose: {result.pose_check.excluded}'
+        return result
     try:
-        result.motion = trial_motion(boundaries, cycles, track, max_gap=max_gap)
+        result.motion = trial_motion(boundaries, cycles, result.pose_check.track,
+                                     max_gap=max_gap)
     except (AnalysisError, MocapError) as error:
         result.excluded = result.excluded or str(error)
+        return result
+    _check_tracking(result, tables, extra, limits, clock)
     if result.outcome_required and result.outcome not in ('success', 'failure') \
             and not result.excluded:
         result.excluded = 'no outcome recorded (the protocol asks for success/failure)'
     return result
+
+
+def _check_tracking(result: TrialResult, tables, extra, limits: Limits, clock: str) -> None:
+    """Servo tracking and the twin's pace over the counted cycles; exclude what fails."""
+    targets, states, factor = extra
+    start, end = result.motion.start_time, result.motion.end_time
+    if targets and states:
+        result.tracking = quality.tracking_quality(
+            tables[targets], tables[states], start, end,
+            max_pitch_rad=limits.max_tracking_error_rad,
+            max_length_m=limits.max_tracking_error_m, clock=clock)
+        if result.tracking.not_following:
+            result.excluded = result.excluded or (
+                'servos did not follow (joint_states vs joint_targets, --max-tracking-error-'
+                'rad/-m): ' + ', '.join(result.tracking.not_following))
+    if factor:
+        # Float64 has no stamp: its times are log times, so compare on the log clock
+        log_start, log_end = start, end
+        if clock == 'stamp':
+            log_start, log_end = _stamp_to_log(tables, start), _stamp_to_log(tables, end)
+        result.real_time_factor = quality.real_time_factor(tables[factor], log_start, log_end,
+                                                           clock='log')
+        mean, lowest = result.real_time_factor
+        if math.isfinite(mean) and mean < limits.min_real_time_factor:
+            result.excluded = result.excluded or (
+                f'the twin fell behind real time: real-time factor {mean:.3f} (lowest '
+                f'{lowest:.3f}) over the counted cycles, below --min-real-time-factor '
+                f'{limits.min_real_time_factor:g}')
+
+
+def _stamp_to_log(tables, time: float) -> float:
+    """Map a header-stamp time to the recorder's log time via the gait_phase table."""
+    for table in tables.values():
+        if 'wave_phase.position' in table and len(table['t']):
+            index = int(np.clip(np.searchsorted(table['t'], time), 0, len(table['t']) - 1))
+            return float(table['log_time'][index]) / 1e9 + (time - float(table['t'][index]))
+    return time
 
 
 def _log_time_at(phase: Dict[str, np.ndarray], t: np.ndarray, time: float) -> int:
@@ -340,20 +456,24 @@ class SettingSummary:
         """Return the number of trials with a speed."""
         return sum(1 for t in self.trials if t.motion is not None)
 
-    def _speeds(self) -> np.ndarray:
+    def speeds(self) -> np.ndarray:
+        """Return the speeds [BL/cyc] of the trials with a speed."""
         return np.array([t.speed for t in self.trials if t.motion is not None])
+
+    @property
+    def description(self) -> stats.Description:
+        """Return n, mean, SD and the 95 % t-interval of the speed [BL/cyc]."""
+        return stats.describe(self.speeds())
 
     @property
     def speed_mean(self) -> float:
         """Return the mean speed [BL/cyc]."""
-        values = self._speeds()
-        return float(values.mean()) if len(values) else math.nan
+        return self.description.mean
 
     @property
     def speed_std(self) -> float:
         """Return the sample standard deviation of the speed [BL/cyc] (NaN for n < 2)."""
-        values = self._speeds()
-        return float(values.std(ddof=1)) if len(values) > 1 else math.nan
+        return self.description.sd
 
     @property
     def displacement_per_cycle_mean(self) -> float:
@@ -377,6 +497,11 @@ class SettingSummary:
         success, count = self.outcomes
         return success / count if count else math.nan
 
+    @property
+    def probability_interval(self) -> Tuple[float, float]:
+        """Return the Wilson 95 % interval of the climbing probability."""
+        return stats.wilson(*self.outcomes)
+
     def value(self, name: str) -> Any:
         """Return one setting value as run (None if not a key)."""
         return dict(self.key).get(name)
@@ -386,14 +511,45 @@ def _round(value: Any) -> Any:
     return float(f'{value:.6g}') if isinstance(value, float) else value
 
 
-def summarize(results: Sequence[TrialResult]) -> List[SettingSummary]:
-    """Group the trials that are not left out by experiment and setting (values as run)."""
+def _as_run(result: TrialResult, name: str) -> Any:
+    return _round(result.params.get(name, result.setting.get(name)))
+
+
+def differing(results: Sequence[TrialResult]) -> Dict[str, List[Any]]:
+    """Return {parameter: its distinct values} for the parameters that differ between trials."""
+    out: Dict[str, List[Any]] = {}
+    used = [r for r in results if not r.excluded]
+    names = list(REPORTED) + sorted({k for r in used for k in r.setting} - set(REPORTED))
+    for name in names:
+        values: List[Any] = []
+        for result in used:
+            value = _as_run(result, name)
+            if value not in values:
+                values.append(value)
+        if len(values) > 1:
+            out[name] = values
+    return out
+
+
+def summarize(results: Sequence[TrialResult], *,
+              pool: Sequence[str] = ()) -> List[SettingSummary]:
+    """
+    Group the trials that are not left out by experiment and setting (values as run).
+
+    A setting is one value of every parameter that differs between the trials given (and of
+    every key of their requested settings), so sessions with different fixed settings are
+    never pooled; the parameters in ``pool`` are left out of the key on purpose (their values
+    are then listed as a/b in ``parameters_as_run``).
+    """
+    split = differing(results)
     groups: Dict[Tuple[str, Tuple], List[TrialResult]] = {}
     for result in results:
         if result.excluded:
             continue
-        keys = sorted(result.setting) or ['a_vert_deg', 'delta_l', 'phi']
-        key = tuple((k, _round(result.params.get(k, result.setting.get(k)))) for k in keys)
+        keys = sorted((set(result.setting) | set(split)) - set(pool))
+        if not keys and not result.setting:
+            keys = [k for k in ('a_vert_deg', 'delta_l', 'phi') if k not in pool]
+        key = tuple((k, _as_run(result, k)) for k in keys)
         groups.setdefault((result.experiment, key), []).append(result)
     summaries = []
     for (experiment, key), trials in sorted(groups.items(), key=lambda item: (
@@ -413,7 +569,7 @@ def summarize(results: Sequence[TrialResult]) -> List[SettingSummary]:
 
 @dataclass
 class Ratio:
-    """The peristalsis ratio at one A_vert (and the other shared parameters)."""
+    """Peristalsis against none at one A_vert (and the other shared parameters)."""
 
     experiment: str
     a_vert_deg: float
@@ -446,6 +602,17 @@ class Ratio:
             parts.append(group.speed_std ** 2 / group.n)
         return math.sqrt(sum(parts)) * self.with_peristalsis.body_length / self.delta_l
 
+    @property
+    def ratio_interval(self) -> Tuple[float, float]:
+        """Return the percentile bootstrap 95 % interval of the ratio."""
+        return stats.bootstrap_ratio(self.with_peristalsis.speeds(), self.without.speeds(),
+                                     self.with_peristalsis.body_length / self.delta_l)
+
+    @property
+    def welch(self) -> stats.Welch:
+        """Return Welch's t-test of the speeds with against without peristalsis."""
+        return stats.welch(self.with_peristalsis.speeds(), self.without.speeds())
+
 
 def peristalsis_ratios(summaries: Sequence[SettingSummary]) -> List[Ratio]:
     """Pair settings with delta_l > 0 and delta_l = 0 that share every other grid value."""
@@ -465,11 +632,50 @@ def peristalsis_ratios(summaries: Sequence[SettingSummary]) -> List[Ratio]:
 
 # -- outputs --------------------------------------------------------------------------------
 
-TRIAL_COLUMNS = ('bag', 'protocol', 'experiment', 'trial_index', 'repeat', 'setting', 'status',
-                 'outcome', 'a_vert_deg', 'delta_l', 'phi', 'k', 'frequency', 'l_ext', 'cycles',
-                 'cycles_counted', 'first_cycle', 'displacement_m', 'speed_bl_per_cycle',
-                 'displacement_per_cycle_m', 'per_cycle_displacement_m', 'heading_x',
-                 'heading_y', 'changed_mid_trial', 'excluded')
+#: trials.csv: (name, Table Schema type, unit, description); the sidecar trials.schema.json.
+TRIAL_FIELDS = (
+    ('bag', 'string', '', 'the bag directory or .mcap file'),
+    ('protocol', 'string', '', 'protocol name of the trial record (empty: not a trial_runner '
+     'bag)'),
+    ('experiment', 'string', '', 'experiment kind: phase_sweep, amplitude_sweep, traversal, '
+     'climbing or custom'),
+    ('trial_index', 'integer', '', 'trial number in the protocol'),
+    ('repeat', 'integer', '', 'repeat number of the setting'),
+    ('setting', 'string', '', 'the requested setting, JSON (protocol grid values, or '
+     '--setting key=value)'),
+    ('status', 'string', '', 'trial status of the record: completed or aborted'),
+    ('outcome', 'string', '', "the operator's answer: success, failure or empty"),
+    ('a_vert_deg', 'number', 'deg', 'vertical wave amplitude as run'),
+    ('delta_l', 'number', 'm', 'peristaltic wave amplitude as run'),
+    ('phi', 'number', 'rad', 'phase offset between the waves as run'),
+    ('k', 'number', '1', 'spatial frequency as run'),
+    ('frequency', 'number', 'Hz', 'temporal frequency as run'),
+    ('l_ext', 'number', 'm', 'mean joint length as run'),
+    ('cycles', 'integer', 'cycle', 'commanded cycles'),
+    ('cycles_counted', 'integer', 'cycle', 'whole cycles counted'),
+    ('first_cycle', 'integer', '', 'index of the first counted cycle'),
+    ('displacement_m', 'number', 'm', 'net displacement along the initial heading'),
+    ('speed_bl_per_cycle', 'number', 'BL/cyc', 'displacement / body length / counted cycles'),
+    ('displacement_per_cycle_m', 'number', 'm/cyc', 'displacement per counted cycle'),
+    ('per_cycle_displacement_m', 'string', 'm', 'displacement of each counted cycle, '
+     'space-separated'),
+    ('heading_x', 'number', '1', 'initial heading, x component'),
+    ('heading_y', 'number', '1', 'initial heading, y component'),
+    ('pose_samples', 'integer', '', 'pose samples in the analysed window (the counted cycles '
+     '+- max_gap)'),
+    ('pose_samples_removed', 'integer', '', 'of those, removed: spikes and not-a-number'),
+    ('pose_removed', 'string', '', 'what was removed from the pose stream and why'),
+    ('pose_dropouts', 'integer', '', 'gaps in the pose stream longer than --max-gap'),
+    ('tracking_rms_pitch_rad', 'number', 'rad', 'largest per-joint RMS of joint_states - '
+     'joint_targets, pitch, over the counted cycles'),
+    ('tracking_rms_length_m', 'number', 'm', 'same, joint length'),
+    ('real_time_factor', 'number', '1', 'twin only: mean real-time factor over the counted '
+     'cycles'),
+    ('changed_mid_trial', 'string', '', 'gait parameters changed during the counted cycles'),
+    ('notes', 'string', '', 'remarks on how the trial was read'),
+    ('excluded', 'string', '', 'why the trial is left out (empty: it counts)'),
+)
+TRIAL_COLUMNS = tuple(f[0] for f in TRIAL_FIELDS)
 
 
 def trial_rows(results: Sequence[TrialResult]) -> List[Dict[str, Any]]:
@@ -477,10 +683,14 @@ def trial_rows(results: Sequence[TrialResult]) -> List[Dict[str, Any]]:
     rows = []
     for r in results:
         m = r.motion
+        check = r.pose_check
+        track = r.tracking
         rows.append({
             'bag': r.bag, 'protocol': r.protocol, 'experiment': r.experiment,
             'trial_index': r.record.get('trial_index', ''), 'repeat': r.record.get('repeat', ''),
-            'setting': r.record.get('setting', ''), 'status': r.record.get('status', ''),
+            'setting': r.record.get('setting', '') or (
+                json.dumps(r.manual_setting, sort_keys=True) if r.manual_setting else ''),
+            'status': r.record.get('status', ''),
             'outcome': r.outcome,
             **{name: _cell(r.params.get(name)) for name in REPORTED if name != 'ramp_time'},
             'cycles_counted': m.cycles_counted if m else '',
@@ -491,39 +701,93 @@ def trial_rows(results: Sequence[TrialResult]) -> List[Dict[str, Any]]:
             'per_cycle_displacement_m': ' '.join(f'{d:.6g}' for d in m.per_cycle) if m else '',
             'heading_x': _cell(m.heading[0] if m else None),
             'heading_y': _cell(m.heading[1] if m else None),
-            'changed_mid_trial': ' '.join(r.changed), 'excluded': r.excluded})
+            'pose_samples': check.samples if check else '',
+            'pose_samples_removed': check.removed if check else '',
+            'pose_removed': check.summary(m.start_time if m else 0.0) if check else '',
+            'pose_dropouts': len(check.dropouts) if check else '',
+            'tracking_rms_pitch_rad': _cell(track.worst_pitch_rad if track else None),
+            'tracking_rms_length_m': _cell(track.worst_length_m if track else None),
+            'real_time_factor': _cell(r.real_time_factor[0]),
+            'changed_mid_trial': ' '.join(r.changed), 'notes': '; '.join(r.notes),
+            'excluded': r.excluded})
     return rows
 
 
-SUMMARY_COLUMNS = ('experiment', 'a_vert_deg', 'delta_l', 'phi', 'setting', 'n',
-                   'speed_mean_bl_per_cycle', 'speed_std_bl_per_cycle',
-                   'displacement_per_cycle_mean_m', 'displacement_per_cycle_std_m',
-                   'successes', 'outcomes', 'climbing_probability', 'peristalsis_ratio',
-                   'peristalsis_ratio_se', 'peristalsis_ratio_per_cm', 'parameters_as_run')
+#: summary.csv: (name, type, unit, description); the sidecar summary.schema.json.
+SUMMARY_FIELDS = (
+    ('experiment', 'string', '', 'experiment kind'),
+    ('a_vert_deg', 'number', 'deg', 'vertical wave amplitude of the setting'),
+    ('delta_l', 'number', 'm', 'peristaltic wave amplitude of the setting'),
+    ('phi', 'number', 'rad', 'phase offset of the setting'),
+    ('setting', 'string', '', 'the setting, JSON: a value of every parameter that differs '
+     'between the bags given (and of the requested setting keys)'),
+    ('n', 'integer', '', 'trials with a speed'),
+    ('speed_mean_bl_per_cycle', 'number', 'BL/cyc', 'mean speed'),
+    ('speed_std_bl_per_cycle', 'number', 'BL/cyc', 'sample standard deviation (n - 1)'),
+    ('speed_ci95_low_bl_per_cycle', 'number', 'BL/cyc', '95 % confidence interval of the '
+     'mean, Student t, lower end'),
+    ('speed_ci95_high_bl_per_cycle', 'number', 'BL/cyc', 'same, upper end'),
+    ('displacement_per_cycle_mean_m', 'number', 'm/cyc', 'mean displacement per cycle'),
+    ('displacement_per_cycle_std_m', 'number', 'm/cyc', 'its sample standard deviation'),
+    ('successes', 'integer', '', 'trials with outcome success'),
+    ('outcomes', 'integer', '', 'trials with an outcome'),
+    ('climbing_probability', 'number', '1', 'successes / outcomes'),
+    ('climbing_probability_ci95_low', 'number', '1', 'Wilson 95 % interval, lower end'),
+    ('climbing_probability_ci95_high', 'number', '1', 'Wilson 95 % interval, upper end'),
+    ('peristalsis_ratio', 'number', '1', '(D_p - D_np) x body_length / delta_l, on the '
+     'delta_l > 0 row'),
+    ('peristalsis_ratio_se', 'number', '1', 'its standard error from the two means'),
+    ('peristalsis_ratio_ci95_low', 'number', '1', 'percentile bootstrap 95 % interval, lower '
+     'end'),
+    ('peristalsis_ratio_ci95_high', 'number', '1', 'same, upper end'),
+    ('peristalsis_ratio_per_cm', 'number', 'BL/cyc/cm', '(D_p - D_np) / delta_l[cm]'),
+    ('welch_t', 'number', '1', "Welch's t-test of the speeds, this delta_l against "
+     'delta_l = 0 at the same other values: t'),
+    ('welch_df', 'number', '1', 'its degrees of freedom (Welch-Satterthwaite)'),
+    ('welch_p', 'number', '1', 'its two-sided p value'),
+    ('hedges_g', 'number', '1', "effect size: Hedges' g (pooled SD, small-sample corrected)"),
+    ('parameters_as_run', 'string', '', 'every reported parameter of the trials, a/b where '
+     'trials of the row differ'),
+)
+SUMMARY_COLUMNS = tuple(f[0] for f in SUMMARY_FIELDS)
 
 
 def summary_rows(summaries: Sequence[SettingSummary],
                  ratios: Sequence[Ratio]) -> List[Dict[str, Any]]:
-    """Return one row per setting (summary.csv); the ratio sits on the delta_l > 0 row."""
+    """Return one row per setting (summary.csv); ratio and test sit on the delta_l > 0 row."""
     by_setting = {id(r.with_peristalsis): r for r in ratios}
     rows = []
     for s in summaries:
         success, count = s.outcomes
         ratio = by_setting.get(id(s))
+        d = s.description
+        low, high = s.probability_interval
+        r_low, r_high = ratio.ratio_interval if ratio else (None, None)
+        test = ratio.welch if ratio else None
         rows.append({
             'experiment': s.experiment,
             'a_vert_deg': _cell(s.value('a_vert_deg')), 'delta_l': _cell(s.value('delta_l')),
             'phi': _cell(s.value('phi')),
             'setting': json.dumps(dict(s.key), sort_keys=True), 'n': s.n,
-            'speed_mean_bl_per_cycle': _cell(s.speed_mean),
-            'speed_std_bl_per_cycle': _cell(s.speed_std),
+            'speed_mean_bl_per_cycle': _cell(d.mean),
+            'speed_std_bl_per_cycle': _cell(d.sd),
+            'speed_ci95_low_bl_per_cycle': _cell(d.ci_low),
+            'speed_ci95_high_bl_per_cycle': _cell(d.ci_high),
             'displacement_per_cycle_mean_m': _cell(s.displacement_per_cycle_mean),
             'displacement_per_cycle_std_m': _cell(s.displacement_per_cycle_std),
             'successes': success if count else '', 'outcomes': count if count else '',
             'climbing_probability': _cell(s.probability if count else None),
+            'climbing_probability_ci95_low': _cell(low if count else None),
+            'climbing_probability_ci95_high': _cell(high if count else None),
             'peristalsis_ratio': _cell(ratio.ratio if ratio else None),
             'peristalsis_ratio_se': _cell(ratio.ratio_se if ratio else None),
+            'peristalsis_ratio_ci95_low': _cell(r_low),
+            'peristalsis_ratio_ci95_high': _cell(r_high),
             'peristalsis_ratio_per_cm': _cell(ratio.ratio_per_cm if ratio else None),
+            'welch_t': _cell(test.t if test else None),
+            'welch_df': _cell(test.df if test else None),
+            'welch_p': _cell(test.p if test else None),
+            'hedges_g': _cell(test.hedges_g if test else None),
             'parameters_as_run': _params_text(s.params)})
     return rows
 
@@ -549,16 +813,49 @@ def _cell(value: Any) -> Any:
     return value
 
 
-def write_csv(path: Path, columns: Sequence[str], rows: Sequence[Dict[str, Any]],
-              comment: str = '') -> None:
-    """Write rows with a header (and ``# comment`` lines before it)."""
+def write_csv(path: Path, columns: Sequence[str], rows: Sequence[Dict[str, Any]]) -> None:
+    """Write rows under a header line (the first line: every tool reads it as the columns)."""
     with open(path, 'w', newline='', encoding='utf-8') as handle:
-        for line in comment.splitlines():
-            handle.write(f'# {line}\n')
         writer = csv.DictWriter(handle, fieldnames=list(columns))
         writer.writeheader()
         for row in rows:
             writer.writerow(row)
+
+
+def table_schema(fields, description: str) -> Dict[str, Any]:
+    """Return a Frictionless Table Schema of (name, type, unit, description) fields."""
+    return {
+        'description': description,
+        'fields': [dict({'name': name, 'type': kind, 'description': text},
+                        **({'unit': unit} if unit else {}))
+                   for name, kind, unit, text in fields],
+        'missingValues': [''],
+    }
+
+
+def write_schemas(out_dir: Path) -> List[Path]:
+    """Write trials.schema.json, summary.schema.json and datapackage.json beside the CSVs."""
+    tables = (
+        ('trials', TRIAL_FIELDS, 'one row per trial bag; speed in body lengths per whole '
+         'cycle (BL/cyc), displacement along the initial heading [m]'),
+        ('summary', SUMMARY_FIELDS, 'one row per setting: n, mean, SD and 95 % interval; '
+         + RATIO_DEFINITION),
+    )
+    written = []
+    resources = []
+    for name, fields, description in tables:
+        path = out_dir / f'{name}.schema.json'
+        path.write_text(json.dumps(table_schema(fields, description), indent=1) + '\n',
+                        encoding='utf-8')
+        written.append(path)
+        resources.append({'name': name, 'path': f'{name}.csv', 'profile': 'tabular-data-resource',
+                          'format': 'csv', 'mediatype': 'text/csv', 'encoding': 'utf-8',
+                          'schema': path.name, 'description': description})
+    package = out_dir / 'datapackage.json'
+    package.write_text(json.dumps({'name': 'periwave-trial-analysis', 'profile':
+                                   'tabular-data-package', 'resources': resources}, indent=1)
+                       + '\n', encoding='utf-8')
+    return written + [package]
 
 
 class _Figures:
@@ -587,17 +884,27 @@ class _Figures:
         self.written.append(path)
 
 
-def _std_or_zero(value: float) -> float:
-    return 0.0 if math.isnan(value) else value
+def _interval(values, lows, highs) -> np.ndarray:
+    """Return asymmetric error bars [2, N] from intervals (0 where an interval is missing)."""
+    below = [v - lo if math.isfinite(lo) else 0.0 for v, lo in zip(values, lows)]
+    above = [hi - v if math.isfinite(hi) else 0.0 for v, hi in zip(values, highs)]
+    return np.array([below, above])
+
+
+def _speed_bars(items: Sequence[SettingSummary]):
+    means = [s.speed_mean for s in items]
+    return means, _interval(means, [s.description.ci_low for s in items],
+                            [s.description.ci_high for s in items])
 
 
 def _phase_figure(figures: _Figures, phased: List[SettingSummary], prefix: str) -> None:
     phased.sort(key=lambda s: s.value('phi'))
     fig, ax = figures.axes()
-    ax.errorbar([s.value('phi') / math.pi for s in phased], [s.speed_mean for s in phased],
-                yerr=[_std_or_zero(s.speed_std) for s in phased], fmt='o-', capsize=3)
+    means, bars = _speed_bars(phased)
+    ax.errorbar([s.value('phi') / math.pi for s in phased], means, yerr=bars, fmt='o-',
+                capsize=3)
     ax.set_xlabel('phi [pi rad]')
-    ax.set_ylabel('speed [BL/cyc]')
+    ax.set_ylabel('speed [BL/cyc], mean and 95 % CI')
     _from_zero(ax)
     figures.save(fig, ax, prefix + 'speed_vs_phi.png', 'Speed vs phase offset (Fig. 4A form)')
 
@@ -606,10 +913,13 @@ def _climbing_figure(figures: _Figures, series, prefix: str) -> None:
     fig, ax = figures.axes()
     for label, items in series:
         items = [s for s in items if s.outcomes[1]]
-        ax.plot([s.value('a_vert_deg') for s in items], [s.probability for s in items], 'o-',
-                label=label)
+        values = [s.probability for s in items]
+        bars = _interval(values, [s.probability_interval[0] for s in items],
+                         [s.probability_interval[1] for s in items])
+        ax.errorbar([s.value('a_vert_deg') for s in items], values, yerr=bars, fmt='o-',
+                    capsize=3, label=label)
     ax.set_xlabel('A_vert [deg]')
-    ax.set_ylabel('climbing probability')
+    ax.set_ylabel('climbing probability, Wilson 95 % CI')
     ax.set_ylim(-0.05, 1.05)
     figures.save(fig, ax, prefix + 'probability_vs_amplitude.png',
                  'Climbing probability (Fig. 6C form)', legend=True)
@@ -621,11 +931,11 @@ def _amplitude_figures(figures: _Figures, series, ratios: Sequence[Ratio], exper
     fig, ax = figures.axes()
     for label, items in series:
         items = [s for s in items if s.n]
-        ax.errorbar([s.value('a_vert_deg') for s in items], [s.speed_mean for s in items],
-                    yerr=[_std_or_zero(s.speed_std) for s in items], fmt='o-', capsize=3,
-                    label=label)
+        means, bars = _speed_bars(items)
+        ax.errorbar([s.value('a_vert_deg') for s in items], means, yerr=bars, fmt='o-',
+                    capsize=3, label=label)
     ax.set_xlabel('A_vert [deg]')
-    ax.set_ylabel('speed [BL/cyc]')
+    ax.set_ylabel('speed [BL/cyc], mean and 95 % CI')
     _from_zero(ax)
     figures.save(fig, ax, prefix + 'speed_vs_amplitude.png',
                  'Traversal speed on rugose terrain (Fig. 7A.1 form)' if traversal
@@ -634,11 +944,14 @@ def _amplitude_figures(figures: _Figures, series, ratios: Sequence[Ratio], exper
     if not mine:
         return
     fig, ax = figures.axes()
-    ax.errorbar([r.a_vert_deg for r in mine], [r.ratio for r in mine],
-                yerr=[_std_or_zero(r.ratio_se) for r in mine], fmt='s-', capsize=3)
+    values = [r.ratio for r in mine]
+    intervals = [r.ratio_interval for r in mine]
+    ax.errorbar([r.a_vert_deg for r in mine], values,
+                yerr=_interval(values, [i[0] for i in intervals], [i[1] for i in intervals]),
+                fmt='s-', capsize=3)
     ax.axhline(1.0, color='grey', lw=0.8, ls='--')
     ax.set_xlabel('A_vert [deg]')
-    ax.set_ylabel('peristalsis ratio [-]')
+    ax.set_ylabel('peristalsis ratio [-], bootstrap 95 % CI')
     figures.save(fig, ax, prefix + 'peristalsis_ratio_vs_amplitude.png',
                  '(D_p - D_np) BL / delta_l (Fig. %s.2 form)' % ('7A' if traversal else '5A'))
 
@@ -708,12 +1021,33 @@ def _setting_label(result: TrialResult) -> str:
     return ', '.join(f'{k}={_short(v)}' for k, v in sorted(result.setting.items()))
 
 
+STATISTICS_DEFINITION = (
+    'mean +- sample standard deviation (n - 1) over the trials of a setting, n = number of '
+    "trials; 95 % CI: Student's t interval of the mean; delta_l > 0 against delta_l = 0 at "
+    "the same other values: Welch's unequal-variance t-test (two-sided), effect size Hedges' "
+    'g (pooled SD, small-sample corrected); climbing probability: Wilson score 95 % interval; '
+    f'peristalsis ratio: percentile bootstrap 95 % interval ({stats.BOOTSTRAP_RESAMPLES} '
+    'resamples of each group, fixed seed). All computed with scipy.stats.')
+
+
+def _fmt(value: float, digits: str = '.4f') -> str:
+    return '' if value is None or not math.isfinite(value) else format(value, digits)
+
+
+def _p_text(p: float) -> str:
+    if not math.isfinite(p):
+        return ''
+    return '< 0.001' if p < 0.001 else f'{p:.3f}'
+
+
 def report_text(results: Sequence[TrialResult], summaries: Sequence[SettingSummary],
-                ratios: Sequence[Ratio], figures: Sequence[Path]) -> str:
-    """Return the Markdown report: definitions, each point with its parameters, left-out trials."""
+                ratios: Sequence[Ratio], figures: Sequence[Path], *,
+                pool: Sequence[str] = (), figures_note: str = '') -> str:
+    """Return the Markdown report: definitions, statistics, what was rejected and why."""
     used = [r for r in results if not r.excluded]
     left = [r for r in results if r.excluded]
     protocols = sorted({r.protocol for r in results if r.protocol})
+    split = differing(results)
     lines = ['# Trial analysis', '',
              f'{len(results)} bag(s) read, {len(used)} trial(s) analysed, {len(left)} left out. '
              f'Protocol(s): {", ".join(protocols) or "none recorded"}.', '',
@@ -726,62 +1060,149 @@ def report_text(results: Sequence[TrialResult], summaries: Sequence[SettingSumma
              'data and the pose stream count (no ramp-out, no partial cycle).',
              '* ' + RATIO_DEFINITION,
              '* climbing probability: successes / trials with an outcome.',
-             '* mean +- sample standard deviation (n - 1) over the trials of a setting; n = '
-             'number of trials.', '',
-             '## Points', '',
+             '* statistics: ' + STATISTICS_DEFINITION,
+             '* only measurements count: pose samples that are not a number, or that jump '
+             'further than the robot can move (a spike), are removed and counted; a jump that '
+             'persists, too many removed samples, servos that did not follow the commands and '
+             'a twin that fell behind real time exclude the trial (see "What was rejected").',
+             '', '## Points', '',
              'Parameters are read from each bag (the gait_generator parameter snapshot and '
              '/parameter_events at the start of the first counted cycle), not from the '
-             'protocol file; a/b means trials of the point ran with different values.', '',
-             '| experiment | setting (as run) | n | speed [BL/cyc] | m/cyc | climbing | '
-             'parameters as run |', '|---|---|---|---|---|---|---|']
+             'protocol file; a/b means trials of the point ran with different values.', '']
+    if split:
+        pooled = [k for k in split if k in pool]
+        lines.append('Settings are split by every parameter that differs between the bags: '
+                     + ', '.join(f'{k} ({"/".join(_short(v) for v in values)})'
+                                 for k, values in split.items() if k not in pool) + '.'
+                     + (f' Pooled on purpose (--pool): {", ".join(pooled)}.' if pooled else ''))
+        lines.append('')
+    lines += ['| experiment | setting (as run) | n | speed [BL/cyc] mean +- SD | 95 % CI | '
+              'm/cyc | climbing (Wilson 95 % CI) | parameters as run |',
+              '|---|---|---|---|---|---|---|---|']
     for s in summaries:
         success, count = s.outcomes
-        climbing = f'{success}/{count} = {s.probability:.2f}' if count else ''
-        speed = (f'{s.speed_mean:.4f} +- {s.speed_std:.4f}' if s.n > 1 else
-                 f'{s.speed_mean:.4f}' if s.n else '')
+        low, high = s.probability_interval
+        climbing = (f'{success}/{count} = {s.probability:.2f} [{low:.2f}, {high:.2f}]'
+                    if count else '')
+        d = s.description
+        speed = (f'{d.mean:.4f} +- {d.sd:.4f}' if s.n > 1 else f'{d.mean:.4f}' if s.n else '')
+        interval = f'[{d.ci_low:.4f}, {d.ci_high:.4f}]' if math.isfinite(d.ci_low) else ''
         per_cycle = f'{s.displacement_per_cycle_mean:.4f}' if s.n else ''
         setting = ', '.join(f'{k}={_short(v)}' for k, v in s.key)
-        lines.append(f'| {s.experiment} | {setting} | {s.n} | {speed} | {per_cycle} | '
-                     f'{climbing} | {_params_text(s.params)} |')
+        lines.append(f'| {s.experiment} | {setting} | {s.n} | {speed} | {interval} | '
+                     f'{per_cycle} | {climbing} | {_params_text(s.params)} |')
     if ratios:
-        lines += ['', '## Peristalsis ratio', '', RATIO_DEFINITION, '',
+        lines += ['', '## Peristalsis against none', '', RATIO_DEFINITION,
+                  "Test: Welch's unequal-variance t-test of the speeds (two-sided), effect "
+                  "size Hedges' g.", '',
                   '| experiment | A_vert [deg] | delta_l [m] | D_p [BL/cyc] | D_np [BL/cyc] | '
-                  'ratio [-] | standard error | BL/cyc per cm |',
-                  '|---|---|---|---|---|---|---|---|']
+                  'ratio [-] | bootstrap 95 % CI | BL/cyc per cm | Welch t (df) | p | '
+                  "Hedges' g |", '|---|---|---|---|---|---|---|---|---|---|---|']
         for r in ratios:
+            low, high = r.ratio_interval
+            test = r.welch
+            interval = f'[{low:.3f}, {high:.3f}]' if math.isfinite(low) else ''
+            t_text = f'{test.t:.2f} ({test.df:.1f})' if math.isfinite(test.t) else ''
             lines.append(f'| {r.experiment} | {r.a_vert_deg:g} | {r.delta_l:g} | '
                          f'{r.with_peristalsis.speed_mean:.4f} | {r.without.speed_mean:.4f} | '
-                         f'{r.ratio:.3f} | {r.ratio_se:.3f} | {r.ratio_per_cm:.4f} |')
+                         f'{r.ratio:.3f} | {interval} | {r.ratio_per_cm:.4f} | {t_text} | '
+                         f'{_p_text(test.p)} | {_fmt(test.hedges_g, ".2f")} |')
     changed = [r for r in used if r.changed]
     if changed:
         lines += ['', '## Parameters changed during a trial', '']
         lines += [f'* {r.bag}: {", ".join(r.changed)}' for r in changed]
-    lines += ['', '## Trials left out', '']
+    lines += _rejected_lines(results)
+    noted = [r for r in results if r.notes]
+    if noted:
+        lines += ['', '## Notes', '']
+        lines += [f'* {r.bag}: {"; ".join(r.notes)}' for r in noted]
+    if figures or figures_note:
+        lines += ['', '## Figures', '']
+        lines += [figures_note] if figures_note else []
+        lines += [f'![{p.stem}]({p.name})' for p in figures]
+        if figures:
+            lines += ['', 'Error bars: 95 % intervals (t for speeds, Wilson for climbing '
+                      'probabilities, bootstrap for the ratio).']
+    return '\n'.join(lines) + '\n'
+
+
+def _rejected_lines(results: Sequence[TrialResult]) -> List[str]:
+    """Return the report section on what was removed from the data and what was left out."""
+    lines = ['', '## What was rejected and why', '']
+    cleaned = [r for r in results if r.pose_check is not None and (
+        r.pose_check.removed or r.pose_check.dropouts)]
+    if cleaned:
+        lines += ['Pose samples removed (the rest of the trial counts unless it is left out '
+                  'below):', '']
+        for r in cleaned:
+            start = r.motion.start_time if r.motion else 0.0
+            lines.append(f'* {r.bag}: {r.pose_check.removed} of {r.pose_check.samples} '
+                         f'samples: {r.pose_check.summary(start)}')
+        lines.append('')
+    tracked = [r for r in results if r.tracking is not None and r.tracking.rms]
+    if tracked:
+        lines += ['Servo tracking over the counted cycles (RMS of joint_states - '
+                  'joint_targets, the worst joint):', '',
+                  '| bag | pitch [rad] | length [m] | samples | followed |',
+                  '|---|---|---|---|---|']
+        for r in tracked:
+            lines.append(f'| {r.bag} | {_fmt(r.tracking.worst_pitch_rad)} | '
+                         f'{_fmt(r.tracking.worst_length_m, ".5f")} | {r.tracking.samples} | '
+                         f'{"no" if r.tracking.not_following else "yes"} |')
+        lines.append('')
+    paced = [r for r in results if math.isfinite(r.real_time_factor[0])]
+    if paced:
+        lines += ["Twin's real-time factor over the counted cycles: "
+                  + ', '.join(f'{Path(r.bag).name} {r.real_time_factor[0]:.3f}' for r in paced),
+                  '']
+    left = [r for r in results if r.excluded]
+    lines.append('Trials left out:')
+    lines.append('')
     if left:
         lines += ['| bag | trial | reason |', '|---|---|---|']
         lines += [f'| {r.bag} | {r.record.get("trial_index", "?")} | {r.excluded} |'
                   for r in left]
     else:
         lines.append('None.')
-    if figures:
-        lines += ['', '## Figures', '']
-        lines += [f'![{p.stem}]({p.name})' for p in figures]
-    return '\n'.join(lines) + '\n'
+    return lines
 
 
-def write_outputs(results: Sequence[TrialResult], out_dir, *,
-                  figures: bool = True) -> Dict[str, Any]:
-    """Write trials.csv, summary.csv, the figures and report.md; return what was written."""
+FIGURES_MISSING = ('figures skipped: matplotlib is not installed (pip install matplotlib, or '
+                   'sudo apt install python3-matplotlib)')
+
+
+def matplotlib_available() -> bool:
+    """Tell whether matplotlib can be imported (figures need it; the rest does not)."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def write_outputs(results: Sequence[TrialResult], out_dir, *, figures: bool = True,
+                  pool: Sequence[str] = ()) -> Dict[str, Any]:
+    """
+    Write trials.csv, summary.csv, their Table Schemas, the figures and report.md.
+
+    Returns what was written; ``figures_note`` says why there are no figures if matplotlib
+    is missing (the rest is written all the same).
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    summaries = summarize(results)
+    summaries = summarize(results, pool=pool)
     ratios = peristalsis_ratios(summaries)
-    write_csv(out_dir / 'trials.csv', TRIAL_COLUMNS, trial_rows(results),
-              'one row per trial bag; speed in body lengths per whole cycle (BL/cyc), '
-              'displacement along the initial heading [m]')
-    write_csv(out_dir / 'summary.csv', SUMMARY_COLUMNS, summary_rows(summaries, ratios),
-              'one row per setting: mean and sample std over n trials\n' + RATIO_DEFINITION)
-    pngs = make_figures(summaries, ratios, results, out_dir) if figures else []
-    (out_dir / 'report.md').write_text(report_text(results, summaries, ratios, pngs),
-                                       encoding='utf-8')
-    return {'summaries': summaries, 'ratios': ratios, 'figures': pngs}
+    write_csv(out_dir / 'trials.csv', TRIAL_COLUMNS, trial_rows(results))
+    write_csv(out_dir / 'summary.csv', SUMMARY_COLUMNS, summary_rows(summaries, ratios))
+    schemas = write_schemas(out_dir)
+    note = ''
+    pngs: List[Path] = []
+    if figures and not matplotlib_available():
+        note = FIGURES_MISSING
+    elif figures:
+        pngs = make_figures(summaries, ratios, results, out_dir)
+    (out_dir / 'report.md').write_text(
+        report_text(results, summaries, ratios, pngs, pool=pool, figures_note=note),
+        encoding='utf-8')
+    return {'summaries': summaries, 'ratios': ratios, 'figures': pngs, 'schemas': schemas,
+            'figures_note': note}

@@ -10,7 +10,7 @@ capture outside ROS. Tracks are in the ROS convention (REP 103): metres, z up, q
 """
 
 import csv
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 import math
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
@@ -24,12 +24,18 @@ class MocapError(ValueError):
 
 @dataclass(frozen=True)
 class PoseTrack:
-    """Poses over time: ``t`` [s] (N,), ``position`` [m] (N, 3), ``orientation`` (N, 4) xyzw."""
+    """
+    Poses over time: ``t`` [s] (N,), ``position`` [m] (N, 3), ``orientation`` (N, 4) xyzw.
+
+    ``invalid_t``: times of the samples left out because a value was not a number (NaN, inf,
+    a zero quaternion), so the pose check can count them.
+    """
 
     t: np.ndarray
     position: np.ndarray
     orientation: np.ndarray
     source: str = ''
+    invalid_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __len__(self) -> int:
         return len(self.t)
@@ -37,7 +43,8 @@ class PoseTrack:
     def window(self, start: float, end: float) -> 'PoseTrack':
         """Return the samples with ``start <= t <= end``."""
         keep = (self.t >= start) & (self.t <= end)
-        return PoseTrack(self.t[keep], self.position[keep], self.orientation[keep], self.source)
+        return PoseTrack(self.t[keep], self.position[keep], self.orientation[keep], self.source,
+                         self.invalid_t[(self.invalid_t >= start) & (self.invalid_t <= end)])
 
     def position_at(self, time: float, max_gap: float) -> Optional[np.ndarray]:
         """
@@ -120,10 +127,15 @@ def from_columns(table: Dict[str, np.ndarray], *, clock: str = 'stamp',
 
 
 def _sorted(track: PoseTrack) -> PoseTrack:
-    finite = np.all(np.isfinite(track.position), axis=1) & np.isfinite(track.t)
+    """Return the track in time order without the samples that are not a number (noted)."""
+    has_time = np.isfinite(track.t)
+    finite = (np.all(np.isfinite(track.position), axis=1)
+              & np.all(np.isfinite(track.orientation), axis=1) & has_time)
+    finite &= np.linalg.norm(np.nan_to_num(track.orientation), axis=1) > 1e-9
     order = np.argsort(track.t[finite], kind='stable')
+    invalid = np.sort(np.concatenate([track.invalid_t, track.t[~finite & has_time]]))
     return PoseTrack(track.t[finite][order], track.position[finite][order],
-                     track.orientation[finite][order], track.source)
+                     track.orientation[finite][order], track.source, invalid)
 
 
 # -- OptiTrack Motive CSV ------------------------------------------------------------------
