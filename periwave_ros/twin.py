@@ -8,8 +8,10 @@ load. The bus runs in this process, alone (its replies must be prompt); the phys
 ROS node run in a child process (:mod:`periwave_ros.core.twin.plant`). The node publishes
 the body pose on ``pose_topic`` (default ``/mocap/pose``, the recorder's motion-capture topic:
 geometry_msgs/PoseStamped, the module centres' mean and the head's orientation),
-``twin/module_poses`` (geometry_msgs/PoseArray, head first) and ``twin/climbed``
-(std_msgs/Bool, latched: a pair of legs on top of the step). ``~/reset`` (std_srvs/Trigger)
+``twin/module_poses`` (geometry_msgs/PoseArray, head first), ``twin/climbed``
+(std_msgs/Bool, latched: a pair of legs on top of the step) and ``twin/real_time_factor``
+(std_msgs/Float64, once a second: simulated over wall time in that second; ``analyze``
+excludes trials where the physics fell behind). ``~/reset`` (std_srvs/Trigger)
 puts the robot back at the start, as a lab places the robot between trials.
 
     twin [--ids 1-8] [--baud 1000000] [--pace] [--return-delay-us US] [--link PATH]
@@ -50,7 +52,7 @@ def _make_node(link: PlantLink, ready):
     from periwave_ros.qos import LATCHED
     from periwave_ros.ros_params import NodeParameters
     from rclpy.node import Node
-    from std_msgs.msg import Bool
+    from std_msgs.msg import Bool, Float64
     from std_srvs.srv import Trigger
 
     class TwinNode(Node):
@@ -70,8 +72,11 @@ def _make_node(link: PlantLink, ready):
             self._climbed_pub = self.create_publisher(Bool, 'twin/climbed', LATCHED)
             self._climbed = False
             self._climbed_pub.publish(Bool(data=False))
+            self._factor_pub = self.create_publisher(Float64, 'twin/real_time_factor', 10)
+            self._last = link.snapshot()
             self.create_service(Trigger, '~/reset', self._on_reset)
             self.create_timer(1.0 / p.pose_rate, self._publish)
+            self.create_timer(1.0, self._publish_factor)
             self.create_timer(10.0, self._report)
             robot = link.robot
             self.get_logger().info(
@@ -96,6 +101,12 @@ def _make_node(link: PlantLink, ready):
                 self._climbed_pub.publish(Bool(data=True))
                 self.get_logger().info(f'climbed: a pair of legs on top at t = '
                                        f'{snap.sim_time:.1f} s')
+
+        def _publish_factor(self) -> None:
+            """twin/real_time_factor: simulated / wall time since the last one."""
+            snap = link.snapshot()
+            self._factor_pub.publish(Float64(data=window_factor(self._last, snap)))
+            self._last = snap
 
         def _on_reset(self, request, response):
             """~/reset: the robot back at the start, climbed cleared (between trials)."""
@@ -128,6 +139,15 @@ def _make_node(link: PlantLink, ready):
                       file=sys.stderr, flush=True)
 
     return TwinNode()
+
+
+def window_factor(before, after) -> float:
+    """Return simulated over wall time between two snapshots (since the start after a reset)."""
+    wall = after.wall_time - before.wall_time
+    sim = after.sim_time - before.sim_time
+    if wall <= 0.0 or sim < 0.0:  # a ~/reset restarted both clocks
+        return after.real_time_factor
+    return sim / wall
 
 
 def _child(link: PlantLink, ros_args, ready) -> None:
