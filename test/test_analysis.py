@@ -420,12 +420,12 @@ def _joint_states(times, values, names):
     return out
 
 
-@pytest.mark.parametrize('offset_rad, excluded', [
+@pytest.mark.parametrize('offset_rad, flagged', [
     (0.02, ''),                                   # servos follow: reported, counted
-    (0.3, 'servos did not follow'),              # joint2 0.3 rad off: not this setting
+    (0.3, 'servos did not follow'),              # joint2 0.3 rad off: flagged
 ])
 def test_tracking_quality_flags_servos_that_did_not_follow(tmp_path, gait, offset_rad,
-                                                           excluded):
+                                                           flagged):
     t_g = gait[0]
     names = ['joint1_pitch', 'joint2_pitch', 'joint1_length', 'joint2_length']
     targets = np.column_stack([0.5 * np.sin(gait[5]), 0.5 * np.sin(gait[5] - 1.0),
@@ -440,10 +440,13 @@ def test_tracking_quality_flags_servos_that_did_not_follow(tmp_path, gait, offse
     result = analysis.analyze_bag(bag)
     assert result.tracking.rms['joint2_pitch'] == pytest.approx(offset_rad, rel=0.05)
     assert result.tracking.rms['joint1_length'] < 1e-4
-    if excluded:
-        assert excluded in result.excluded and 'joint2_pitch RMS 0.3 rad' in result.excluded
+    assert not result.excluded, result.excluded  # counted, as the issue asks: flagged
+    if flagged:
+        [flag] = result.flags
+        assert flagged in flag and 'joint2_pitch RMS 0.3 rad' in flag
+        assert analysis.trial_rows([result])[0]['flags'] == flag
     else:
-        assert not result.excluded, result.excluded
+        assert not result.flags
 
 
 @pytest.mark.parametrize('factor, excluded', [(1.0, False), (0.6, True)])

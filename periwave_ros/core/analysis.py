@@ -158,6 +158,7 @@ class TrialResult:
     real_time_factor: Tuple[float, float] = (math.nan, math.nan)  # twin: mean, lowest
     manual_setting: Dict[str, Any] = field(default_factory=dict)  # --setting key=value
     notes: List[str] = field(default_factory=list)
+    flags: List[str] = field(default_factory=list)  # counted, but to be looked at
 
     @property
     def protocol(self) -> str:
@@ -391,7 +392,7 @@ def analyze_bag(path, *, clock: str = 'stamp', max_gap: float = DEFAULT_MAX_GAP,
 
 
 def _check_tracking(result: TrialResult, tables, extra, limits: Limits, clock: str) -> None:
-    """Servo tracking and the twin's pace over the counted cycles; exclude what fails."""
+    """Servo tracking (flagged) and the twin's pace (excluded) over the counted cycles."""
     targets, states, factor = extra
     start, end = result.motion.start_time, result.motion.end_time
     if targets and states:
@@ -400,7 +401,7 @@ def _check_tracking(result: TrialResult, tables, extra, limits: Limits, clock: s
             max_pitch_rad=limits.max_tracking_error_rad,
             max_length_m=limits.max_tracking_error_m, clock=clock)
         if result.tracking.not_following:
-            result.excluded = result.excluded or (
+            result.flags.append(
                 'servos did not follow (joint_states vs joint_targets, --max-tracking-error-'
                 'rad/-m): ' + ', '.join(result.tracking.not_following))
     if factor:
@@ -505,6 +506,13 @@ class SettingSummary:
     def value(self, name: str) -> Any:
         """Return one setting value as run (None if not a key)."""
         return dict(self.key).get(name)
+
+    def as_run(self, name: str) -> Any:
+        """Return the value of a key, or of a parameter all trials ran with (else None)."""
+        if name in dict(self.key):
+            return self.value(name)
+        values = self.params.get(name, [])
+        return values[0] if len(values) == 1 else None
 
 
 def _round(value: Any) -> Any:
@@ -619,13 +627,13 @@ def peristalsis_ratios(summaries: Sequence[SettingSummary]) -> List[Ratio]:
     ratios = []
     for with_p in summaries:
         delta_l = with_p.value('delta_l')
-        if not delta_l or with_p.value('a_vert_deg') is None:
+        if not delta_l or with_p.as_run('a_vert_deg') is None:
             continue
         others = tuple((k, v) for k, v in with_p.key if k != 'delta_l')
         for without in summaries:
             if without.experiment == with_p.experiment and without.value('delta_l') == 0.0 \
                     and tuple((k, v) for k, v in without.key if k != 'delta_l') == others:
-                ratios.append(Ratio(with_p.experiment, with_p.value('a_vert_deg'), delta_l,
+                ratios.append(Ratio(with_p.experiment, with_p.as_run('a_vert_deg'), delta_l,
                                     with_p, without))
     return ratios
 
@@ -672,6 +680,8 @@ TRIAL_FIELDS = (
     ('real_time_factor', 'number', '1', 'twin only: mean real-time factor over the counted '
      'cycles'),
     ('changed_mid_trial', 'string', '', 'gait parameters changed during the counted cycles'),
+    ('flags', 'string', '', 'counted, but to be looked at: servos that did not follow the '
+     'commands (--max-tracking-error-rad/-m)'),
     ('notes', 'string', '', 'remarks on how the trial was read'),
     ('excluded', 'string', '', 'why the trial is left out (empty: it counts)'),
 )
@@ -708,7 +718,8 @@ def trial_rows(results: Sequence[TrialResult]) -> List[Dict[str, Any]]:
             'tracking_rms_pitch_rad': _cell(track.worst_pitch_rad if track else None),
             'tracking_rms_length_m': _cell(track.worst_length_m if track else None),
             'real_time_factor': _cell(r.real_time_factor[0]),
-            'changed_mid_trial': ' '.join(r.changed), 'notes': '; '.join(r.notes),
+            'changed_mid_trial': ' '.join(r.changed), 'flags': '; '.join(r.flags),
+            'notes': '; '.join(r.notes),
             'excluded': r.excluded})
     return rows
 
@@ -716,12 +727,14 @@ def trial_rows(results: Sequence[TrialResult]) -> List[Dict[str, Any]]:
 #: summary.csv: (name, type, unit, description); the sidecar summary.schema.json.
 SUMMARY_FIELDS = (
     ('experiment', 'string', '', 'experiment kind'),
-    ('a_vert_deg', 'number', 'deg', 'vertical wave amplitude of the setting'),
-    ('delta_l', 'number', 'm', 'peristaltic wave amplitude of the setting'),
-    ('phi', 'number', 'rad', 'phase offset of the setting'),
+    ('a_vert_deg', 'number', 'deg', 'vertical wave amplitude of the setting (empty: its '
+     'trials ran different values, see parameters_as_run)'),
+    ('delta_l', 'number', 'm', 'peristaltic wave amplitude of the setting (same)'),
+    ('phi', 'number', 'rad', 'phase offset of the setting (same)'),
     ('setting', 'string', '', 'the setting, JSON: a value of every parameter that differs '
      'between the bags given (and of the requested setting keys)'),
     ('n', 'integer', '', 'trials with a speed'),
+    ('flagged', 'integer', '', 'of those, trials with a flag (see trials.csv flags)'),
     ('speed_mean_bl_per_cycle', 'number', 'BL/cyc', 'mean speed'),
     ('speed_std_bl_per_cycle', 'number', 'BL/cyc', 'sample standard deviation (n - 1)'),
     ('speed_ci95_low_bl_per_cycle', 'number', 'BL/cyc', '95 % confidence interval of the '
@@ -766,9 +779,10 @@ def summary_rows(summaries: Sequence[SettingSummary],
         test = ratio.welch if ratio else None
         rows.append({
             'experiment': s.experiment,
-            'a_vert_deg': _cell(s.value('a_vert_deg')), 'delta_l': _cell(s.value('delta_l')),
-            'phi': _cell(s.value('phi')),
+            'a_vert_deg': _cell(s.as_run('a_vert_deg')),
+            'delta_l': _cell(s.as_run('delta_l')), 'phi': _cell(s.as_run('phi')),
             'setting': json.dumps(dict(s.key), sort_keys=True), 'n': s.n,
+            'flagged': sum(1 for t in s.trials if t.flags),
             'speed_mean_bl_per_cycle': _cell(d.mean),
             'speed_std_bl_per_cycle': _cell(d.sd),
             'speed_ci95_low_bl_per_cycle': _cell(d.ci_low),
@@ -1063,8 +1077,9 @@ def report_text(results: Sequence[TrialResult], summaries: Sequence[SettingSumma
              '* statistics: ' + STATISTICS_DEFINITION,
              '* only measurements count: pose samples that are not a number, or that jump '
              'further than the robot can move (a spike), are removed and counted; a jump that '
-             'persists, too many removed samples, servos that did not follow the commands and '
-             'a twin that fell behind real time exclude the trial (see "What was rejected").',
+             'persists, too many removed samples and a twin that fell behind real time exclude '
+             'the trial; servos that did not follow the commands flag it (see "What was '
+             'rejected").',
              '', '## Points', '',
              'Parameters are read from each bag (the gait_generator parameter snapshot and '
              '/parameter_events at the start of the first counted cycle), not from the '
@@ -1149,6 +1164,11 @@ def _rejected_lines(results: Sequence[TrialResult]) -> List[str]:
             lines.append(f'| {r.bag} | {_fmt(r.tracking.worst_pitch_rad)} | '
                          f'{_fmt(r.tracking.worst_length_m, ".5f")} | {r.tracking.samples} | '
                          f'{"no" if r.tracking.not_following else "yes"} |')
+        lines.append('')
+    flagged = [r for r in results if r.flags and not r.excluded]
+    if flagged:
+        lines += ['Flagged (counted, but look at them):', '']
+        lines += [f'* {r.bag}: {"; ".join(r.flags)}' for r in flagged]
         lines.append('')
     paced = [r for r in results if math.isfinite(r.real_time_factor[0])]
     if paced:
