@@ -26,6 +26,7 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-serial</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
   <!-- the ROBOTIS SDK is released for Jazzy as the ROS package dynamixel_sdk -->
   <exec_depend>dynamixel_sdk</exec_depend>
   <!-- The Python packages mcap and mcap-ros2-support (and rosbags, for the tests), and the
@@ -36,6 +37,7 @@
   <test_depend>ament_pep257</test_depend>
   <test_depend>ament_xmllint</test_depend>
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-pandas</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -38,13 +38,14 @@ setup(
         ('share/' + PACKAGE + '/foxglove', glob('share/foxglove/*.json')),
     ],
     install_requires=['setuptools', 'numpy', 'PyYAML', 'dynamixel-sdk', 'mcap',
-                      'mcap-ros2-support', 'pyserial'],
+                      'mcap-ros2-support', 'pyserial',
+                      'scipy'],  # analyze's statistics
     zip_safe=True,
     maintainer='periwave_ros maintainers',
     maintainer_email='maintainers@periwave-ros.org',
     description='ROS 2 control for the cable-driven peristaltic-wave robot.',
     license='Apache-2.0',
-    tests_require=['pytest'],
+    tests_require=['pytest', 'pandas'],
     entry_points={
         'console_scripts': [f'{name} = {target}' for name, target in EXECUTABLES.items()],
     },
