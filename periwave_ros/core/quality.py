@@ -159,13 +159,13 @@ def check_pose(track: PoseTrack, start: float, end: float, bounds: PoseBounds) -
     t = track.t[index]
     for k in np.flatnonzero(np.diff(t) > bounds.max_gap):
         check.dropouts.append((float(t[k]), float(t[k + 1] - t[k])))
-    # runs of samples that agree with the one before
-    runs: List[List[int]] = [[int(index[0])]]
-    for a, b in zip(index[:-1], index[1:]):
-        if _agree(track, int(a), int(b), bounds)[0]:
-            runs[-1].append(int(b))
-        else:
-            runs.append([int(b)])
+    # runs of samples that agree with the one before (vectorised: one pass over the pairs)
+    dt = np.diff(t)
+    step = np.linalg.norm(np.diff(track.position[index], axis=0), axis=1)
+    turn = _angles(track.orientation[index[:-1]], track.orientation[index[1:]])
+    breaks = np.flatnonzero((step > bounds.max_speed * dt + bounds.jitter)
+                            | (turn > bounds.max_turn_rate * dt + bounds.jitter_rad)) + 1
+    runs = [[int(i) for i in part] for part in np.split(index, breaks)]
     long_runs = [r for r in runs if track.t[r[-1]] - track.t[r[0]] >= bounds.max_spike]
     if not long_runs:
         check.excluded = (f'the pose stream never holds still for {bounds.max_spike:g} s '
