@@ -135,6 +135,10 @@ def check_arguments(args) -> str:
     for key, value in args.setting:
         if isinstance(value, float) and not math.isfinite(value):
             return f'--setting {key}={value}: must be a finite number'
+    known = list(analysis.REPORTED) + [key for key, _ in args.setting]
+    for name in args.pool:
+        if name not in known:
+            return f'--pool {name}: not a parameter of a setting (one of {", ".join(known)})'
     return ''
 
 

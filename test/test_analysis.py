@@ -643,6 +643,7 @@ def analyze_main(argv):
     ('--max-removed=2', '--max-removed = 2: must be at most 1'),
     ('--min-real-time-factor=-0.5', '--min-real-time-factor'),
     ('--pose-jitter=inf', '--pose-jitter = inf'),
+    ('--pool=a_vert', '--pool a_vert: not a parameter of a setting'),  # a typo, not ignored
 ])
 def test_bad_arguments_fail_before_the_work_with_one_line_and_status_2(
         tmp_path, gait, capsys, case, option):
