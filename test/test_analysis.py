@@ -150,6 +150,13 @@ def gait():
     return gait_run()
 
 
+@pytest.fixture(scope='module')
+def one_bag(gait, tmp_path_factory):
+    """Write one trial bag of known speed, shared by the tests that do not change it."""
+    return write_bag(tmp_path_factory.mktemp('one') / 'b', gait, pose_stream(gait),
+                     record=record_for())
+
+
 def test_cycle_boundaries_are_the_whole_cycles_of_the_last_start(gait):
     boundaries = analysis.cycle_boundaries(*gait[:5])
     start = T0 + 1.0
@@ -646,8 +653,8 @@ def analyze_main(argv):
     ('--pool=a_vert', '--pool a_vert: not a parameter of a setting'),  # a typo, not ignored
 ])
 def test_bad_arguments_fail_before_the_work_with_one_line_and_status_2(
-        tmp_path, gait, capsys, case, option):
-    bag = write_bag(tmp_path / 'b', gait, pose_stream(gait), record=record_for())
+        tmp_path, one_bag, capsys, case, option):
+    bag = one_bag
     out = tmp_path / 'out'
     extra = []
     if case == 'out_is_a_file':
@@ -672,8 +679,8 @@ def test_bad_arguments_fail_before_the_work_with_one_line_and_status_2(
 
 
 def test_without_matplotlib_the_csvs_are_written_and_one_line_says_how_to_install(
-        tmp_path, gait):
-    bag = write_bag(tmp_path / 'b', gait, pose_stream(gait), record=record_for())
+        tmp_path, one_bag):
+    bag = one_bag
     hidden = tmp_path / 'hidden' / 'matplotlib'
     hidden.mkdir(parents=True)
     (hidden / '__init__.py').write_text("raise ImportError('matplotlib hidden by the test')\n")
