@@ -95,7 +95,8 @@ SNAPSHOT = {'a_vert_deg': 35.0, 'delta_l': 0.01, 'phi': 3 * math.pi / 2, 'k': 1.
             'frequency': FREQUENCY, 'l_ext': 0.015, 'cycles': CYCLES, 'ramp_time': 1.0}
 
 
-def write_bag(path, gait, poses=None, *, record=None, snapshot=None, extra=()):
+def write_bag(path, gait, poses=None, *, record=None, snapshot=None, extra=(),
+              with_phase=True):
     """Write a trial_runner-style bag; ``extra``: (topic, type, [(t, message)]) to add."""
     from geometry_msgs.msg import PoseStamped
     from rclpy import serialization
@@ -108,12 +109,13 @@ def write_bag(path, gait, poses=None, *, record=None, snapshot=None, extra=()):
         if snapshot:
             writer.write_metadata(*parameter_snapshot('/gait_generator', snapshot,
                                                       time_ns=int(T0 * 1e9)))
-        writer.add_topic('/gait_phase', 'sensor_msgs/msg/JointState')
         messages = []
         for topic, type_name, stream in extra:
             writer.add_topic(topic, type_name)
             messages += [(t, topic, serialization.serialize_message(m)) for t, m in stream]
-        for i in range(len(t_g)):
+        if with_phase:
+            writer.add_topic('/gait_phase', 'sensor_msgs/msg/JointState')
+        for i in range(len(t_g) if with_phase else 0):
             msg = JointState(name=['wave_phase', 'cycle_index', 'envelope'],
                              position=[phase[i], cycle[i], envelope[i]],
                              velocity=[rate[i], 0.0, 0.0])
@@ -631,6 +633,26 @@ def test_a_rosbag2_bag_written_by_rosbags_is_analysed_to_its_known_speed(tmp_pat
     assert float(row['a_vert_deg']) == 30.0 and row['cycles_counted'] == str(CYCLES)
     assert float(row['speed_bl_per_cycle']) == pytest.approx(KNOWN, rel=0.01)
     assert json.loads(row['setting'])['terrain'] == 'flat'
+
+
+def test_a_bag_with_joint_targets_and_no_gait_phase_is_cut_into_cycles_by_eq_1(tmp_path, gait):
+    # a lab's bag without gait_phase: the wave phase is fitted to the commanded pitches
+    t_g, _, _, envelope, _, theta = gait
+    names = [f'joint{i + 1}_pitch' for i in range(4)]
+    a_vert = math.radians(35.0)
+    pitches = np.column_stack([envelope * a_vert * np.sin(2 * math.pi * i / 4 - theta)
+                               for i in range(4)])
+    extra = [('/joint_targets', 'sensor_msgs/msg/JointState',
+              _joint_states(t_g, pitches, names))]
+    bag = write_bag(tmp_path / 'b', gait, pose_stream(gait), record=record_for(), extra=extra,
+                    with_phase=False)
+    result = analysis.analyze_bag(bag)
+    assert not result.excluded, result.excluded
+    assert result.motion.cycles_counted == CYCLES
+    assert result.speed == pytest.approx(KNOWN, rel=0.01)
+    assert result.motion.start_time == pytest.approx(analysis.cycle_boundaries(*gait[:5])[0],
+                                                     abs=0.02)
+    assert 'fitted to joint_targets' in result.notes[0]
 
 
 # -- bad arguments fail before the work; no matplotlib, no figures -----------------------

@@ -311,13 +311,14 @@ def analyze_bag(path, *, clock: str = 'stamp', max_gap: float = DEFAULT_MAX_GAP,
     changes = parameter_timeline(path)
     gait_node = _gait_node(changes)
     phase_topic = _topic(topics, 'gait_phase', 'sensor_msgs/msg/JointState')
+    targets_topic = _topic(topics, 'joint_targets', 'sensor_msgs/msg/JointState')
     if record.get('status') == 'aborted':
         result.excluded = f'aborted: {record.get("abort_reason") or "no reason given"}'
     elif not clean:
         result.excluded = 'the bag did not close cleanly (no metadata.yaml or truncated)'
-    elif phase_topic is None:
-        result.excluded = 'no gait_phase in the bag'
-    if phase_topic is None:
+    elif phase_topic is None and targets_topic is None:
+        result.excluded = 'no gait_phase (nor joint_targets) in the bag'
+    if phase_topic is None and targets_topic is None:
         result.params, _ = parameters_at(changes, gait_node, 2 ** 62)
         _apply_manual_setting(result, setting or {})
         return result
@@ -326,13 +327,19 @@ def analyze_bag(path, *, clock: str = 'stamp', max_gap: float = DEFAULT_MAX_GAP,
         wanted_pose = next((n for n, i in sorted(topics.items())
                             if i.type_name == 'geometry_msgs/msg/PoseStamped'), wanted_pose)
     found_pose = wanted_pose if wanted_pose in topics else None
-    extra = [_topic(topics, 'joint_targets', 'sensor_msgs/msg/JointState'),
-             _topic(topics, 'joint_states', 'sensor_msgs/msg/JointState'),
+    extra = [targets_topic, _topic(topics, 'joint_states', 'sensor_msgs/msg/JointState'),
              _topic(topics, 'real_time_factor', 'std_msgs/msg/Float64')]
-    tables = to_arrays(path, [phase_topic] + [t for t in [found_pose] + extra if t])
-    phase = tables[phase_topic]
-    t = phase['t'] if clock == 'stamp' else phase['log_time'].astype(np.float64) / 1e9
+    tables = to_arrays(path, [t for t in [phase_topic, found_pose] + extra if t])
     try:
+        if phase_topic is None:
+            provisional, _ = parameters_at(changes, gait_node, 2 ** 62)
+            provisional.update({k: v for k, v in (setting or {}).items() if k in REPORTED})
+            phase_topic = '(phase from joint_targets)'
+            tables[phase_topic] = phase_from_targets(tables[targets_topic], provisional)
+            result.notes.append('no gait_phase: the wave phase is fitted to joint_targets '
+                                '(Eq. 1)')
+        phase = tables[phase_topic]
+        t = phase['t'] if clock == 'stamp' else phase['log_time'].astype(np.float64) / 1e9
         boundaries = cycle_boundaries(t, phase['cycle_index.position'],
                                       phase['wave_phase.position'], phase['envelope.position'],
                                       phase['wave_phase.velocity'])
@@ -426,6 +433,54 @@ def _stamp_to_log(tables, time: float) -> float:
             index = int(np.clip(np.searchsorted(table['t'], time), 0, len(table['t']) - 1))
             return float(table['log_time'][index]) / 1e9 + (time - float(table['t'][index]))
     return time
+
+
+def phase_from_targets(targets: Dict[str, np.ndarray],
+                       params: Dict[str, Any]) -> Dict[str, np.ndarray]:
+    """
+    Return a gait_phase table fitted to a joint_targets table (for bags without gait_phase).
+
+    Eq. 1: alpha_i = E A sin(2 pi k i / N - theta), i = 0 .. N - 1, so at each sample
+    (E A cos theta, E A sin theta) is the least-squares solution of the N pitches: theta and the
+    envelope E follow. A run starts where the amplitude rises above 2 % of its largest value
+    (theta from 0 there, as a start from rest resets it) and theta is unwrapped along it.
+    ``params``: ``k`` (default 1) and ``frequency`` (the phase rate; default: fitted).
+    """
+    pitch = sorted((c for c in targets if c.endswith('_pitch.position')),
+                   key=lambda c: int(''.join(ch for ch in c.split('_')[0] if ch.isdigit()) or 0))
+    if len(pitch) < 2:
+        raise AnalysisError('joint_targets has fewer than two *_pitch joints: no wave phase')
+    n = len(pitch)
+    k = _float(params.get('k'), 1.0)
+    spatial = TWO_PI * k * np.arange(n) / n
+    design = np.column_stack([np.sin(spatial), -np.cos(spatial)])
+    if np.linalg.matrix_rank(design) < 2:
+        raise AnalysisError(f'k = {k:g} with {n} joints: every joint in phase, the wave phase '
+                            'cannot be fitted to joint_targets')
+    alpha = np.column_stack([targets[c] for c in pitch])
+    alpha = np.where(np.isfinite(alpha), alpha, 0.0)
+    x, y = np.linalg.lstsq(design, alpha.T, rcond=None)[0]
+    amplitude = np.hypot(x, y)
+    top = float(amplitude.max()) if len(amplitude) else 0.0
+    moving = amplitude > 0.02 * top if top > 0 else np.zeros(len(amplitude), dtype=bool)
+    theta = np.zeros(len(amplitude))
+    wrapped = np.mod(np.arctan2(y, x), TWO_PI)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], moving.astype(int), [0]])))
+    for begin, end in zip(edges[::2], edges[1::2]):
+        theta[begin:end] = np.unwrap(wrapped[begin:end])
+        theta[begin:end] -= TWO_PI * np.floor(theta[begin] / TWO_PI)
+    t = targets['t']
+    rate = _float(params.get('frequency'), math.nan) * TWO_PI
+    if not math.isfinite(rate) or rate <= 0:
+        steps = np.diff(theta)[moving[1:] & moving[:-1]]
+        spans = np.diff(t)[moving[1:] & moving[:-1]]
+        rate = float(np.median(steps / spans)) if len(steps) else 0.0
+    cycle_index = np.where(moving, np.floor(theta / TWO_PI), 0.0)
+    return {'t': t, 'log_time': targets['log_time'],
+            'cycle_index.position': cycle_index,
+            'wave_phase.position': np.where(moving, theta - TWO_PI * cycle_index, 0.0),
+            'envelope.position': np.where(moving, amplitude / top if top else 0.0, 0.0),
+            'wave_phase.velocity': np.full(len(t), rate)}
 
 
 def _log_time_at(phase: Dict[str, np.ndarray], t: np.ndarray, time: float) -> int:
