@@ -382,6 +382,8 @@ def _flip(quats, index, end=None):
     ('many_spikes', None, 'above --max-removed 5 %'),
     # the sign of a quaternion is not a flip (q and -q are the same orientation)
     ('negated_quaternion', 0, ''),
+    # the head pitching 50 degrees in one step and staying (the twin's head does): no flip
+    ('fast_head_pitch', 0, ''),
 ])
 def test_pose_checks(tmp_path, gait, case, removed, reason):
     times, positions, quats = pose_stream(gait)
@@ -399,6 +401,13 @@ def test_pose_checks(tmp_path, gait, case, removed, reason):
         positions[first:_index_after(times, boundaries[CYCLES]):10] += [0.0, 0.0, 1.0]
     elif case == 'negated_quaternion':
         quats[middle:] *= -1.0
+    elif case == 'fast_head_pitch':
+        pitch = np.array([0.0, math.sin(math.radians(25.0)), 0.0, math.cos(math.radians(25.0))])
+        for i in range(middle, len(quats)):  # q_yaw * q_pitch: the heading stays
+            x, y, z, w = quats[i]
+            px, py, pz, pw = pitch
+            quats[i] = [w * px + x * pw + y * pz - z * py, w * py - x * pz + y * pw + z * px,
+                        w * pz + x * py - y * px + z * pw, w * pw - x * px - y * py - z * pz]
     bag = write_bag(tmp_path / 'b', gait, (times, positions, quats), record=record_for())
     result = analysis.analyze_bag(bag)
     if reason:
