@@ -291,12 +291,12 @@ def test_analyze_command_writes_csvs_figures_and_report(tmp_path, gait):
     assert result.returncode == 0, result.stderr
     assert '2 of 3 trial(s) analysed' in result.stdout
     with open(out / 'trials.csv') as handle:
-        rows = list(csv.DictReader(line for line in handle if not line.startswith('#')))
+        rows = list(csv.DictReader(handle))  # the header is the first line
     assert len(rows) == 3
     assert float(rows[0]['speed_bl_per_cycle']) == pytest.approx(KNOWN, rel=0.01)
     assert rows[2]['excluded'] == 'aborted: estop'
     with open(out / 'summary.csv') as handle:
-        summary = list(csv.DictReader(line for line in handle if not line.startswith('#')))
+        summary = list(csv.DictReader(handle))
     assert [row['n'] for row in summary] == ['1', '1']
     assert (out / 'phase_sweep_speed_vs_phi.png').stat().st_size > 1000
     report = (out / 'report.md').read_text()
