@@ -418,6 +418,23 @@ def test_pose_checks(tmp_path, gait, case, removed, reason):
         assert result.speed == pytest.approx(KNOWN, rel=0.01)
 
 
+@pytest.mark.parametrize('spiked, removed', [
+    ([100, 104], 2),        # two spikes 4 samples apart: the 3 good samples between are kept
+    ([0], 1),               # the very first sample
+    ([599], 1),             # the very last sample
+    ([200, 201, 202], 3),   # a spike of three samples
+])
+def test_check_pose_removes_exactly_the_spiked_samples(spiked, removed):
+    t = np.arange(600) / 120.0
+    position = np.column_stack([0.05 * t, np.zeros(600), np.full(600, 0.1)])
+    position[spiked] += [5.0, 0.0, 0.0]
+    track = mocap.PoseTrack(t, position, np.tile([0.0, 0.0, 0.0, 1.0], (600, 1)))
+    check = quality.check_pose(track, 0.0, t[-1], quality.PoseBounds().resolved(0.75, 0.2))
+    assert not check.excluded and check.removed == removed
+    assert sorted(set(np.round(t, 9)) - set(np.round(check.track.t, 9))) == \
+        pytest.approx(sorted(t[spiked]))
+
+
 def test_pose_bounds_derive_from_the_gait_and_the_body():
     bounds = quality.PoseBounds().resolved(0.75, 1.0)
     assert bounds.max_speed == pytest.approx(quality.SPEED_BOUND_BL_PER_CYCLE * 0.75)

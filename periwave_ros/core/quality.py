@@ -172,24 +172,34 @@ def check_pose(track: PoseTrack, start: float, end: float, bounds: PoseBounds) -
                           f'(--max-spike) between jumps: {len(runs)} runs in '
                           f'{t[-1] - t[0]:.1f} s')
         return check
-    for before, after in zip(long_runs[:-1], long_runs[1:]):
-        ok, distance, angle = _agree(track, before[-1], after[0], bounds)
-        if not ok:
-            check.excluded = (
-                f'persistent pose jump at {track.t[after[0]] - start:+.2f} s from the first '
-                f'cycle: {distance:.3g} m and {math.degrees(angle):.0f} deg in '
-                f'{track.t[after[0]] - track.t[before[-1]]:.3g} s, beyond '
-                f'{bounds.max_speed:.3g} m/s, {bounds.max_turn_rate:.3g} rad/s '
-                f'(--max-speed, --max-turn-rate) and not back within {bounds.max_spike:g} s '
-                '(a re-assigned marker or rigid body?)')
-            return check
-    keep_ids = {i for r in long_runs for i in r}
+    # walk the runs: a run that agrees with the last sample kept is kept (a short run of good
+    # samples between two spikes too); a short one that does not is a spike; a long one that
+    # does not is a persistent jump. Before the first long run, its first sample is the
+    # reference.
     removed: List[int] = []
+    last: Optional[int] = None
     for run in runs:
-        if run[0] in keep_ids:
+        is_long = track.t[run[-1]] - track.t[run[0]] >= bounds.max_spike
+        if last is None and is_long:
+            last = run[-1]
             continue
-        before = [r for r in long_runs if r[-1] < run[0]]
-        ref = before[-1][-1] if before else long_runs[0][0]
+        if last is None:
+            ref, ok = long_runs[0][0], _agree(track, run[-1], long_runs[0][0], bounds)[0]
+        else:
+            ref = last
+            ok, distance, angle = _agree(track, last, run[0], bounds)
+            if not ok and is_long:
+                check.excluded = (
+                    f'persistent pose jump at {track.t[run[0]] - start:+.2f} s from the first '
+                    f'cycle: {distance:.3g} m and {math.degrees(angle):.0f} deg in '
+                    f'{track.t[run[0]] - track.t[last]:.3g} s, beyond '
+                    f'{bounds.max_speed:.3g} m/s, {bounds.max_turn_rate:.3g} rad/s '
+                    f'(--max-speed, --max-turn-rate) and not back within '
+                    f'{bounds.max_spike:g} s (a re-assigned marker or rigid body?)')
+                return check
+        if ok:
+            last = run[-1]
+            continue
         size = max(float(np.linalg.norm(track.position[i] - track.position[ref])) for i in run)
         check.spikes.append((float(track.t[run[0]]), len(run), size))
         removed += run
