@@ -301,6 +301,7 @@ def analyze_bag(path, *, clock: str = 'stamp', max_gap: float = DEFAULT_MAX_GAP,
     bounds = replace(limits.pose, max_gap=max_gap)
     try:
         with open_bag(path) as reader:
+            empty = reader.empty
             record = dict(reader.metadata().get(TRIAL_METADATA_NAME, {}))
             clean = (reader.has_metadata_yaml or path.is_file()) and not reader.truncated
             topics = reader.topics()
@@ -312,7 +313,9 @@ def analyze_bag(path, *, clock: str = 'stamp', max_gap: float = DEFAULT_MAX_GAP,
     gait_node = _gait_node(changes)
     phase_topic = _topic(topics, 'gait_phase', 'sensor_msgs/msg/JointState')
     targets_topic = _topic(topics, 'joint_targets', 'sensor_msgs/msg/JointState')
-    if record.get('status') == 'aborted':
+    if empty:
+        result.excluded = 'empty bag (0-byte file: nothing was ever recorded)'
+    elif record.get('status') == 'aborted':
         result.excluded = f'aborted: {record.get("abort_reason") or "no reason given"}'
     elif not clean:
         result.excluded = 'the bag did not close cleanly (no metadata.yaml or truncated)'
