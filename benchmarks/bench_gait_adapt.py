@@ -67,10 +67,10 @@ def main():
     base = config.GAIT_TABLE.defaults().replace(frequency=0.15)
     cases = [
         ('phi pi, 40 deg, ramp 3 s: delta_l -> 0',
-         dict(phi=math.pi, a_vert_deg=40.0, ramp_time=3.0), dict(delta_l=0.0)),
-        ('phi pi, ramp 2 s: a_vert 35 -> 40 deg', dict(phi=math.pi), dict(a_vert_deg=40.0)),
-        ('35 deg, ramp 2 s: phi 3pi/2 -> 0', {}, dict(phi=0.0)),
-        ('35 deg, ramp 2 s: a_vert 35 -> 60 deg', {}, dict(a_vert_deg=60.0)),
+         {'phi': math.pi, 'a_vert_deg': 40.0, 'ramp_time': 3.0}, {'delta_l': 0.0}),
+        ('phi pi, ramp 2 s: a_vert 35 -> 40 deg', {'phi': math.pi}, {'a_vert_deg': 40.0}),
+        ('35 deg, ramp 2 s: phi 3pi/2 -> 0', {}, {'phi': 0.0}),
+        ('35 deg, ramp 2 s: a_vert 35 -> 60 deg', {}, {'a_vert_deg': 60.0}),
     ]
     print(f'{"change":42s} {"fraction":>8s} {"slew s":>7s} {"plan ms":>8s} {"ramp s":>7s} '
           f'{"ramp ms":>8s} {"peak":>6s} {"unadapted":>9s}   bound')
