@@ -1,5 +1,5 @@
 """
-Regenerate what is generated from the parameter specs: README tables and params/*.yaml.
+Regenerate what is generated from the parameter specs: docs/parameters.md and params/*.yaml.
 
 The one generator of those files (the rendering is :mod:`periwave_ros.core.param_docs`).
 Usage: python scripts/regenerate_docs.py   (from the repository root; test/test_docs.py
@@ -17,12 +17,12 @@ BEGIN, END = '<!-- params:begin -->\n', '<!-- params:end -->'
 
 
 def main() -> None:
-    """Rewrite the README parameter block and every params/<node>.yaml."""
-    with open('README.md', encoding='utf-8') as handle:
+    """Rewrite the parameter block of docs/parameters.md and every params/<node>.yaml."""
+    with open(os.path.join('docs', 'parameters.md'), encoding='utf-8') as handle:
         readme = handle.read()
     start = readme.index(BEGIN) + len(BEGIN)
     readme = readme[:start] + param_docs.readme_tables() + readme[readme.index(END):]
-    with open('README.md', 'w', encoding='utf-8') as handle:
+    with open(os.path.join('docs', 'parameters.md'), 'w', encoding='utf-8') as handle:
         handle.write(readme)
     for node in param_docs.TABLES:
         with open(os.path.join('params', f'{node}.yaml'), 'w', encoding='utf-8') as handle:

@@ -16,13 +16,13 @@ def read(*parts):
         return handle.read()
 
 
-def test_readme_parameter_tables_match_the_specs():
-    readme = read('README.md')
+def test_parameter_tables_match_the_specs():
+    readme = read('docs', 'parameters.md')
     begin, end = '<!-- params:begin -->\n', '<!-- params:end -->'
     assert begin in readme and end in readme
     block = readme[readme.index(begin) + len(begin):readme.index(end)]
     assert block == param_docs.readme_tables(), (
-        'README parameter tables are out of date: regenerate with '
+        'docs/parameters.md tables are out of date: regenerate with '
         '`python scripts/regenerate_docs.py`')
 
 
@@ -39,8 +39,8 @@ def test_params_yaml_is_the_generated_one_and_valid(node):
 
 
 @pytest.mark.parametrize('node', sorted(param_docs.TABLES))
-def test_descriptor_text_is_the_readme_text(node):
-    readme = read('README.md')
+def test_descriptor_text_is_the_documented_text(node):
+    readme = read('docs', 'parameters.md')
     for spec in param_docs.TABLES[node].specs.values():
         assert spec.full_description.replace('|', '\\|') in readme, spec.name
 

@@ -1,5 +1,5 @@
 """
-The documentation registry: every node's parameter table, rendered for the README and params/.
+The documentation registry: every node's parameter table, rendered for docs/parameters.md and params/.
 
 It sits above every table (gait and kinematics in :mod:`periwave_ros.core.config`, the
 bridge's, the recorder's and the player's) and no node imports it: only the one generator,
@@ -34,8 +34,8 @@ GEOMETRY_HEADER = (
 
 
 def readme_tables() -> str:
-    """Return the README's parameter tables, generated from the specs."""
-    return '\n'.join(f'### {name}\n\n{table.markdown_rows()}\n'
+    """Return docs/parameters.md's parameter tables, generated from the specs."""
+    return '\n'.join(f'## {name}\n\n{table.markdown_rows()}\n'
                      for name, table in TABLES.items())
 
 
