@@ -79,6 +79,18 @@ _INT_BOUNDS = {'cycles': (1, 1000), 'repeats': (1, 1000), 'seed': (0, 2 ** 32 - 
 _FLOAT_BOUNDS = {'body_length': (0.0, 10.0), 'settle_time': (0.0, 3600.0)}
 _NAME = re.compile(r'^[A-Za-z0-9_-]{1,64}$')
 _MAX_TRIALS = 100000
+#: Settings a grid may expand to: each is checked as a whole wave (about 12 ms here), so this
+#: bounds ``--check`` to seconds. Counted before any setting is built.
+_MAX_SETTINGS = 1000
+#: Bounds of the file itself, checked before or while it is parsed (a hostile or broken file
+#: is refused in milliseconds, not after it has taken the memory or the stack).
+MAX_FILE_BYTES = 256 * 1024
+MAX_DEPTH = 8                # nested mappings / lists (a protocol needs 4)
+MAX_EXPRESSION_CHARS = 100   # a number written as arithmetic, e.g. 1/(4*pi**2)
+MAX_EXPRESSION_NODES = 40    # numbers, names and operators in it
+MAX_MAGNITUDE = 1e9          # of every number given, and of every step of an expression
+_SHOWN_CHARS = 80            # of a value quoted in an error
+_NO_VALUE = object()         # an error about a key, not its value
 
 
 class ProtocolError(ValueError):
@@ -90,7 +102,21 @@ class ProtocolError(ValueError):
         self.problem = problem
         self.source = source
         where = f'{source}: ' if source else ''
-        super().__init__(f'{where}{key} = {value!r}: {problem}')
+        if value is _NO_VALUE:
+            super().__init__(f'{where}{key + ": " if key else ""}{problem}')
+        else:
+            super().__init__(f'{where}{key} = {_shown(value)}: {problem}')
+
+
+def _shown(value: Any) -> str:
+    """Return ``repr(value)`` cut to one short line (an error never quotes a whole file)."""
+    try:
+        text = repr(value)
+    except (RecursionError, ValueError):  # a value nested too deep, an int too long to print
+        text = f'<{type(value).__name__}>'
+    if len(text) > _SHOWN_CHARS:
+        text = text[:_SHOWN_CHARS - 18] + f'... ({len(text)} chars)'
+    return text
 
 
 @dataclass(frozen=True)
@@ -242,53 +268,156 @@ def parse_number(key: str, value: Any, source: str = '') -> float:
     """
     Return ``value`` as a number; strings may be arithmetic on ``pi`` (``7*pi/4``, ``3pi/2``).
 
-    Raises ProtocolError naming the key for anything else.
+    Raises ProtocolError naming the key for anything else. The arithmetic is bounded: at most
+    MAX_EXPRESSION_CHARS characters and MAX_EXPRESSION_NODES numbers and operators, computed
+    in floating point with every step finite and within MAX_MAGNITUDE (``9**9**9`` is refused
+    at once, not computed); so is a number given as such.
     """
     if isinstance(value, bool):
         raise ProtocolError(key, value, 'expected a number', source)
     if isinstance(value, (int, float)):
+        if not (math.isfinite(value) and abs(value) <= MAX_MAGNITUDE):
+            raise ProtocolError(key, value, f'must be a finite number within '
+                                f'+-{MAX_MAGNITUDE:g}', source)
         return value
     if not isinstance(value, str):
         raise ProtocolError(key, value, 'expected a number', source)
+    if len(value) > MAX_EXPRESSION_CHARS:
+        raise ProtocolError(key, value, f'an expression of {len(value)} characters, above the '
+                            f'maximum {MAX_EXPRESSION_CHARS}', source)
     text = re.sub(r'(\d)\s*pi', r'\1*pi', value.strip())  # 3pi/2 -> 3*pi/2
     try:
         tree = ast.parse(text, mode='eval')
-        return float(_evaluate(tree.body))
-    except (SyntaxError, ValueError, TypeError, ZeroDivisionError, OverflowError):
+    except (SyntaxError, ValueError, RecursionError, MemoryError):
+        tree = None
+    nodes = sum(1 for _ in ast.walk(tree.body)) if tree is not None else 0
+    if nodes > MAX_EXPRESSION_NODES:
+        raise ProtocolError(key, value, f'an expression of {nodes} terms, above the '
+                            f'maximum {MAX_EXPRESSION_NODES}', source)
+    try:
+        if tree is None:
+            raise ValueError('not arithmetic')
+        return _evaluate(tree.body)
+    except _Bound as bound:
+        raise ProtocolError(key, value, f'{bound} (every step of the arithmetic must be a '
+                            f'finite number within +-{MAX_MAGNITUDE:g})', source) from None
+    except (SyntaxError, ValueError, TypeError, ZeroDivisionError, OverflowError,
+            RecursionError, MemoryError):
         raise ProtocolError(key, value, 'expected a number or arithmetic on pi '
                             '(e.g. 3*pi/2)', source) from None
 
 
+class _Bound(ValueError):
+    """A step of an expression outside the bounds (the message says which)."""
+
+
+def _bounded(number: Any) -> float:
+    if not isinstance(number, float) or not math.isfinite(number):
+        raise _Bound(f'gives {_shown(number)}')
+    if abs(number) > MAX_MAGNITUDE:
+        raise _Bound(f'a step gives {number:.3g}')
+    return number
+
+
 def _evaluate(node) -> float:
+    # floats only: a float power overflows (OverflowError) or ends at once, whatever the
+    # operands; an int power of big ints would run for ever
     if isinstance(node, ast.Constant) and isinstance(node.value, (int, float)) \
             and not isinstance(node.value, bool):
-        return node.value
+        if isinstance(node.value, int) and abs(node.value) > MAX_MAGNITUDE:
+            raise _Bound(f'the number {_shown(node.value)} is too large')
+        return _bounded(float(node.value))
     if isinstance(node, ast.Name) and node.id == 'pi':
         return math.pi
     if isinstance(node, ast.BinOp) and type(node.op) in _BINARY:
-        return _BINARY[type(node.op)](_evaluate(node.left), _evaluate(node.right))
+        left, right = _evaluate(node.left), _evaluate(node.right)
+        try:
+            return _bounded(_BINARY[type(node.op)](left, right))
+        except OverflowError:
+            raise _Bound('a step overflows') from None
     if isinstance(node, ast.UnaryOp) and type(node.op) in _UNARY:
-        return _UNARY[type(node.op)](_evaluate(node.operand))
+        return _bounded(_UNARY[type(node.op)](_evaluate(node.operand)))
     raise ValueError('not arithmetic')
 
 
 # -- loading and validation --------------------------------------------------------------
 
 def load(path) -> Protocol:
-    """Read and validate a protocol file; raise ProtocolError (or OSError) naming the problem."""
+    """
+    Read and validate a protocol file; raise ProtocolError (or OSError) naming the problem.
+
+    The file is bounded before it is built into values: at most MAX_FILE_BYTES of UTF-8 text,
+    mappings and lists nested at most MAX_DEPTH deep, and no YAML aliases (``*name``: a few
+    lines of them expand to gigabytes). Each refusal is one line naming the file.
+    """
     path = Path(path)
-    text = path.read_text(encoding='utf-8')
+    where = str(path)
+    if path.is_dir():
+        raise ProtocolError('', _NO_VALUE, 'is a directory, not a protocol file', where)
+    with open(path, 'rb') as handle:
+        raw = handle.read(MAX_FILE_BYTES + 1)
+    if len(raw) > MAX_FILE_BYTES:
+        size = path.stat().st_size
+        raise ProtocolError('', _NO_VALUE, f'{size} bytes, above the maximum '
+                            f'{MAX_FILE_BYTES} of a protocol file', where)
     try:
-        data = yaml.safe_load(text)
+        text = raw.decode('utf-8')
+    except UnicodeDecodeError as error:
+        raise ProtocolError('', _NO_VALUE, f'not UTF-8 text (byte {raw[error.start]:#04x} '
+                            f'at offset {error.start})', where) from None
+    loader = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+    try:
+        _check_structure(text, loader, where)
+        data = yaml.load(text, Loader=loader)
     except yaml.YAMLError as error:
-        raise ProtocolError('(file)', str(path), f'not valid YAML: {error}', str(path))
-    return from_dict(data, source=str(path))
+        raise ProtocolError('', _NO_VALUE, f'not valid YAML: {_yaml_text(error)}',
+                            where) from None
+    except (ValueError, RecursionError, MemoryError) as error:  # an int of 5000 digits
+        if isinstance(error, ProtocolError):
+            raise
+        raise ProtocolError('', _NO_VALUE, f'not a valid value: {_shown(str(error))}',
+                            where) from None
+    return from_dict(data, source=where)
+
+
+def _check_structure(text: str, loader, where: str) -> None:
+    """Refuse aliases and nesting deeper than MAX_DEPTH, from the parser's events alone."""
+    depth = 0
+    for event in yaml.parse(text, Loader=loader):
+        if isinstance(event, yaml.AliasEvent):
+            raise ProtocolError('', _NO_VALUE, f'uses the YAML alias *{event.anchor} '
+                                f'({_mark(event)}): aliases are not accepted in a protocol; '
+                                'write the value out', where)
+        if isinstance(event, yaml.CollectionStartEvent):
+            depth += 1
+            if depth > MAX_DEPTH:
+                raise ProtocolError('', _NO_VALUE, f'nested deeper than {MAX_DEPTH} levels '
+                                    f'({_mark(event)})', where)
+        elif isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+            depth -= 1
+
+
+def _mark(event) -> str:
+    mark = event.start_mark
+    return f'line {mark.line + 1}, column {mark.column + 1}' if mark is not None else 'here'
+
+
+def _yaml_text(error: Exception) -> str:
+    """Return a YAML error as one line: what is wrong and where."""
+    problem = getattr(error, 'problem', None)
+    mark = getattr(error, 'problem_mark', None)
+    if problem is None:
+        return _shown(' '.join(str(error).split()))
+    text = ' '.join(problem.split())
+    if mark is not None:
+        text += f' (line {mark.line + 1}, column {mark.column + 1})'
+    return text
 
 
 def from_dict(data: Any, source: str = '') -> Protocol:
     """Validate a protocol given as a mapping (the file's content)."""
     if not isinstance(data, Mapping) or set(data) != {'protocol'}:
-        shown = sorted(data) if isinstance(data, Mapping) else type(data).__name__
+        shown = sorted(map(str, data)) if isinstance(data, Mapping) else type(data).__name__
         raise ProtocolError('(top level)', shown, 'expected exactly one key, "protocol"',
                             source)
     body = data['protocol']
@@ -307,19 +436,26 @@ def from_dict(data: Any, source: str = '') -> Protocol:
             continue
         values[key] = _check_top(key, kind, body[key], text, source)
     fixed = _gait_block('fixed', values['fixed'] or {}, source, lists=False)
+    both = sorted(set(fixed) & set(map(str, values['grid'] or {})))
+    if both:  # the key is the problem: its values (a grid of them) are not quoted
+        raise ProtocolError(f'protocol.grid.{both[0]}', _NO_VALUE,
+                            f'{both[0]} is also given in protocol.fixed; give it in one place',
+                            source)
     grid = _gait_block('grid', values['grid'] or {}, source, lists=True)
-    both = sorted(set(fixed) & set(grid))
-    if both:
-        raise ProtocolError(f'protocol.grid.{both[0]}', grid[both[0]],
-                            'also given in protocol.fixed; give it in one place', source)
     if values['outcome'] == 'success_failure' and not values['outcome_question']:
         values['outcome_question'] = 'Did the trial succeed?'
+    # counted before a single setting is built (or checked, ~12 ms each)
+    sizes = [len(v) for v in grid.values()]
+    count = math.prod(sizes)
+    shape = ' x '.join(str(n) for n in sizes) + f' = {count}' if len(sizes) > 1 else str(count)
+    if count > _MAX_SETTINGS:
+        raise ProtocolError('protocol.grid', _NO_VALUE, f'{shape} settings, above the maximum '
+                            f'{_MAX_SETTINGS} (each is checked as a whole wave)', source)
+    if count * values['repeats'] > _MAX_TRIALS:
+        raise ProtocolError('protocol.grid', _NO_VALUE, f'{shape} settings x '
+                            f'{values["repeats"]} repeats = {count * values["repeats"]} '
+                            f'trials, above the maximum {_MAX_TRIALS}', source)
     settings = _settings(fixed, grid, source)
-    count = len(settings) * values['repeats']
-    if count > _MAX_TRIALS:
-        raise ProtocolError('protocol.grid', {k: len(v) for k, v in grid.items()},
-                            f'expands to {count} trials, above the maximum {_MAX_TRIALS}',
-                            source)
     return Protocol(
         name=values['name'], cycles=values['cycles'], fixed=tuple(fixed.items()),
         grid=tuple((k, tuple(v)) for k, v in grid.items()),
@@ -404,14 +540,18 @@ def _grid_values(name: str, value: Any, source: str) -> List[Any]:
         if not step > 0.0 or stop < start:
             raise ProtocolError(f'{name}.step', value['step'],
                                 'must be above 0, with to >= from', source)
-        count = int(math.floor((stop - start) / step + 1e-9)) + 1
-        if count > _MAX_TRIALS:
-            raise ProtocolError(name, dict(value), f'gives {count} values, above the maximum '
-                                f'{_MAX_TRIALS}', source)
+        span = (stop - start) / step + 1e-9  # finite: both bounded, step above 0
+        if not span < _MAX_SETTINGS:
+            raise ProtocolError(name, dict(value), f'gives {span + 1:.6g} values, '
+                                f'above the maximum {_MAX_SETTINGS}', source)
+        count = int(math.floor(span)) + 1
         return [start + i * step for i in range(count)]
     if isinstance(value, (list, tuple)):
         if not value:
             raise ProtocolError(name, value, 'an empty list gives no trials', source)
+        if len(value) > _MAX_SETTINGS:
+            raise ProtocolError(name, _NO_VALUE, f'lists {len(value)} values, above the maximum '
+                                f'{_MAX_SETTINGS}', source)
         return list(value)
     raise ProtocolError(name, value, 'expected a list of values or {from, to, step}', source)
 
