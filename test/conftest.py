@@ -10,6 +10,7 @@ import fcntl
 import gc
 import os
 import random
+import sys
 import tempfile
 
 import pytest
@@ -43,11 +44,22 @@ def pytest_configure(config):
         os.environ['PERIWAVE_TEST_DOMAIN_ID'] = str(domain_id)
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     os.environ.pop('ROS_STATIC_PEERS', None)
+    try:
+        _timeout_scale()  # PERIWAVE_TEST_TIMEOUT_SCALE: a bad value stops the run at once
+    except ValueError as error:
+        raise pytest.UsageError(str(error)) from None
+
+
+def _timeout_scale():
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from harness import timeout_scale
+    return timeout_scale()
 
 
 def pytest_report_header(config):
     return (f"ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID')} "
-            f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE')}")
+            f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE')} "
+            f'PERIWAVE_TEST_TIMEOUT_SCALE={_timeout_scale():g}')
 
 
 @pytest.fixture

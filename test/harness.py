@@ -19,6 +19,36 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 
+#: Every timeout the tests wait for is multiplied by this (PERIWAVE_TEST_TIMEOUT_SCALE, default
+#: 1): on a loaded or slow machine, PERIWAVE_TEST_TIMEOUT_SCALE=3 gives everything three times
+#: as long instead of failing at the first slow run. conftest refuses a value that is not a
+#: finite number above 0.
+TIMEOUT_SCALE_VARIABLE = 'PERIWAVE_TEST_TIMEOUT_SCALE'
+
+
+def timeout_scale() -> float:
+    """Return the timeout factor from the environment; raise ValueError naming a bad one."""
+    text = os.environ.get(TIMEOUT_SCALE_VARIABLE, '').strip() or '1'
+    try:
+        scale = float(text)
+    except ValueError:
+        scale = float('nan')
+    if not 0.0 < scale < float('inf'):
+        raise ValueError(f'{TIMEOUT_SCALE_VARIABLE} = {text!r}: must be a finite number above 0 '
+                         '(the factor every test timeout is multiplied by; default 1)')
+    return scale
+
+
+def scaled(seconds):
+    """Return a test timeout [s] multiplied by the factor (:func:`timeout_scale`)."""
+    return None if seconds is None else seconds * timeout_scale()
+
+
+def _timed_out(timeout, what):
+    scale = timeout_scale()
+    factor = f' ({timeout:g} s x {TIMEOUT_SCALE_VARIABLE} {scale:g})' if scale != 1.0 else ''
+    return AssertionError(f'timed out after {timeout * scale:g} s{factor} waiting for {what}')
+
 
 class Harness:
     """Spin a set of nodes together with a probe node, from the test's own thread."""
@@ -39,11 +69,11 @@ class Harness:
         return node
 
     def spin_until(self, predicate, timeout=10.0, what='condition'):
-        """Spin until ``predicate()`` is true; fail the test with ``what`` on timeout."""
-        deadline = time.monotonic() + timeout
+        """Spin until ``predicate()`` is true; fail the test with ``what`` on timeout (scaled)."""
+        deadline = time.monotonic() + scaled(timeout)
         while not predicate():
             if time.monotonic() > deadline:
-                raise AssertionError(f'timed out after {timeout} s waiting for {what}')
+                raise _timed_out(timeout, what)
             self.executor.spin_once(timeout_sec=0.01)
 
     def spin_for(self, seconds):
@@ -126,11 +156,11 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def wait_for(condition, timeout=5.0, what='condition'):
-    """Poll ``condition`` (nothing spins) until true; fail the test with ``what`` on timeout."""
-    deadline = time.monotonic() + timeout
+    """Poll ``condition`` (nothing spins) until true; fail with ``what`` on timeout (scaled)."""
+    deadline = time.monotonic() + scaled(timeout)
     while not condition():
         if time.monotonic() > deadline:
-            raise AssertionError(f'timed out after {timeout} s waiting for {what}')
+            raise _timed_out(timeout, what)
         time.sleep(0.01)
 
 
@@ -144,12 +174,12 @@ def subprocess_env():
 
 
 def interrupt_when(process, condition, timeout, what, exit_timeout=30.0):
-    """Wait for ``condition``, send SIGINT (Ctrl-C) and return the process's output."""
+    """Wait for ``condition``, send SIGINT (Ctrl-C) and return the process's output (scaled)."""
     try:
         wait_for(lambda: condition() or process.poll() is not None, timeout, what)
         assert process.poll() is None, process.communicate()[0]
         process.send_signal(signal.SIGINT)
-        output, _ = process.communicate(timeout=exit_timeout)
+        output, _ = process.communicate(timeout=scaled(exit_timeout))
     finally:
         if process.poll() is None:
             process.kill()
@@ -160,7 +190,7 @@ def sigkill_now(process) -> int:
     """SIGKILL ``process`` now and reap it; return when it was killed [ns since the epoch]."""
     kill_ns = time.time_ns()
     process.send_signal(signal.SIGKILL)
-    process.wait(timeout=10)
+    process.wait(timeout=scaled(10))
     return kill_ns
 
 
