@@ -173,6 +173,24 @@ def subprocess_env():
     return env
 
 
+def package_env(**extra):
+    """
+    Return the environment for ``python -m periwave_ros.X`` run from a temporary directory.
+
+    The package this test imported comes first on PYTHONPATH (every entry absolute), so the
+    child runs the same code whatever its working directory, and nothing in the checkout (a
+    ``bags/`` or ``smoke/`` left there) is in its way. ``extra``: variables to set.
+    """
+    import periwave_ros
+    root = os.path.dirname(os.path.dirname(os.path.abspath(periwave_ros.__file__)))
+    paths = [root] + [os.path.abspath(p) for p in
+                      os.environ.get('PYTHONPATH', '').split(os.pathsep) if p]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(dict.fromkeys(paths)),
+               PYTHONUNBUFFERED='1')
+    env.update(extra)
+    return env
+
+
 def interrupt_when(process, condition, timeout, what, exit_timeout=30.0):
     """Wait for ``condition``, send SIGINT (Ctrl-C) and return the process's output (scaled)."""
     try:

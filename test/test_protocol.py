@@ -2,12 +2,16 @@
 
 import math
 import os
+import shutil
 import subprocess
 import sys
 
 from periwave_ros.core import protocol as proto
 import pytest
 import yaml
+
+sys.path.insert(0, os.path.dirname(__file__))
+from harness import Harness, package_env, scaled  # noqa: E402,I100
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHIPPED = os.path.join(ROOT, 'params', 'protocols')
@@ -143,34 +147,41 @@ def test_resume_counts_only_clean_completed_trials_of_the_same_plan(tmp_path):
     assert proto.completed_trials(records, protocol) == {1: 'bag1', 6: 'bag6'}
 
 
-def run_check(*args):
+def run_check(*args, cwd, env=None):
+    """Run ``trial_runner --check ARGS`` from ``cwd`` (a temporary directory)."""
     return subprocess.run([sys.executable, '-m', 'periwave_ros.trial_runner', '--check',
-                           *args], capture_output=True, text=True, timeout=60, cwd=ROOT)
+                           *args], capture_output=True, text=True, timeout=scaled(60), cwd=cwd,
+                          env=env or package_env())
 
 
 def test_check_prints_the_plan(tmp_path):
-    result = run_check('phase_sweep')
+    result = run_check('phase_sweep', cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert '8 settings x 3 repeats = 24 trials of 3 cycles' in result.stdout
     assert 'expected duration 50 min 58 s' in result.stdout  # 24 x (3 x 39.48 s + 4 s + 5 s)
 
 
 def test_check_refuses_a_bad_file_with_status_2(tmp_path):
-    result = run_check(str(write(tmp_path, dict(BASE, fixed={'a_vert_deg': 95.0}))))
+    result = run_check(str(write(tmp_path, dict(BASE, fixed={'a_vert_deg': 95.0}))),
+                       cwd=tmp_path)
     assert result.returncode == 2
     assert 'protocol.fixed.a_vert_deg = 95.0: above the maximum 90 deg' in result.stderr
 
 
 def test_check_moves_nothing(tmp_path):
-    """--check beside a running gait_generator: its state and parameters stay as they were."""
+    """--check beside a running gait_generator: nothing moves, nothing is written."""
     import rclpy
     from rclpy.context import Context
     from std_msgs.msg import String
-    sys.path.insert(0, os.path.dirname(__file__))
-    from harness import Harness
     from periwave_ros.qos import LATCHED
 
-    gait = subprocess.Popen([sys.executable, '-m', 'periwave_ros.gait_generator'], cwd=ROOT)
+    # the check runs in a directory and a home of its own: whatever the checkout holds (the
+    # bags/ that run_main.sh writes) is neither looked at nor changed
+    cwd, home = tmp_path / 'cwd', tmp_path / 'home'
+    cwd.mkdir()
+    home.mkdir()
+    gait = subprocess.Popen([sys.executable, '-m', 'periwave_ros.gait_generator'],
+                            cwd=tmp_path, env=package_env(HOME=str(home)))
     context = Context()
     rclpy.init(context=context)
     harness = Harness(context)
@@ -178,18 +189,20 @@ def test_check_moves_nothing(tmp_path):
         states = harness.collect(String, 'gait_state', qos=LATCHED)
         harness.spin_until(lambda: states, 30, 'gait_state')
         before = harness.get_params('gait_generator', 'phi', 'a_vert_deg', 'cycles')
-        result = run_check('smoke')
+        home_before = sorted(p.relative_to(home) for p in home.rglob('*'))
+        result = run_check('smoke', cwd=cwd, env=package_env(HOME=str(home)))
         assert result.returncode == 0, result.stderr
         harness.spin_for(1.0)
         assert [s.data for s in states] == ['stopped']
         assert harness.get_params('gait_generator', 'phi', 'a_vert_deg', 'cycles') == before
-        assert not (tmp_path / 'bags').exists() and not os.path.exists(os.path.join(ROOT,
-                                                                                    'bags'))
+        assert list(cwd.iterdir()) == []  # no bags/, nothing at all
+        # nothing under its home either (the gait_generator's ROS log is there from before)
+        assert sorted(p.relative_to(home) for p in home.rglob('*')) == home_before
     finally:
         harness.close()
         rclpy.try_shutdown(context=context)
         gait.terminate()
-        gait.wait(timeout=10)
+        gait.wait(timeout=scaled(10))
 
 
 def test_progress_counts_trials_and_learns_the_eta():
@@ -235,3 +248,25 @@ def test_a_shipped_name_is_found_in_the_source_tree_and_in_an_install(tmp_path, 
 def test_setup_installs_the_protocols():
     text = open(os.path.join(ROOT, 'setup.py')).read()
     assert "('share/' + PACKAGE + '/params/protocols', glob('params/protocols/*.yaml'))" in text
+
+
+def test_the_tests_pass_in_a_checkout_that_holds_bags_and_a_smoke_folder(tmp_path):
+    """
+    What the README's main command (bags/) or a user (a smoke/ folder) leaves in the checkout.
+
+    The checks of this file that run trial_runner run again in a copy of the tests whose root
+    holds both: they must pass there as here (they look only under their temporary dirs).
+    """
+    clone = tmp_path / 'clone'
+    shutil.copytree(os.path.dirname(os.path.abspath(__file__)), clone / 'test',
+                    ignore=shutil.ignore_patterns('__pycache__'))
+    shutil.copytree(SHIPPED, clone / 'params' / 'protocols')
+    (clone / 'bags' / 'rosbag2_2026_01_01-00_00_00').mkdir(parents=True)
+    (clone / 'smoke').mkdir()
+    done = subprocess.run(
+        [sys.executable, '-m', 'pytest', '-p', 'no:cacheprovider', '-q', '-x',
+         str(clone / 'test' / 'test_protocol.py'), '-k',
+         'check_moves_nothing or check_prints_the_plan or check_refuses'],
+        capture_output=True, text=True, timeout=scaled(180), cwd=clone, env=package_env())
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
+    assert '3 passed' in done.stdout, done.stdout[-2000:]
