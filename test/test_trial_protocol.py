@@ -22,6 +22,9 @@ from periwave_ros.core.bag import open_bag, parameter_timeline
 import pytest
 import yaml
 
+sys.path.insert(0, os.path.dirname(__file__))
+from harness import package_env, scaled  # noqa: E402,I100
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SPEED = 0.05  # m/s, the test pose publisher
 FREQUENCY = 0.15
@@ -38,9 +41,9 @@ def protocol_file(tmp_path, phis):
 
 
 @pytest.fixture
-def pose_source():
+def pose_source(tmp_path):
     process = subprocess.Popen([sys.executable, os.path.join(ROOT, 'test', 'pose_publisher.py'),
-                                str(SPEED)], cwd=ROOT)
+                                str(SPEED)], cwd=tmp_path, env=package_env())
     yield process
     process.terminate()
     process.wait(timeout=10)
@@ -56,8 +59,8 @@ def bringup(tmp_path, protocol, *extra):
                # now and then, which the default servo_lost_timeout (0.3 s) reports as lost
                # servos. This test is about the protocol's bags, not the bridge's timing.
                '--ros-args', '-p', 'servo_lost_timeout:=2.0', '-p', 'packet_timeout_margin:=0.05']
-    return subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, env=dict(os.environ, HOME=str(home)))
+    return subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=package_env(HOME=str(home)))
 
 
 class Output:
@@ -125,7 +128,8 @@ def test_bringup_protocol_one_bag_per_trial_and_analyze_reads_what_ran(tmp_path,
     out_dir = tmp_path / 'out'
     command = [sys.executable, '-m', 'periwave_ros.analyze', str(tmp_path / 'bags'), '--out',
                str(out_dir)]
-    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    done = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True,
+                          timeout=scaled(120), env=package_env())
     assert done.returncode == 0, done.stderr
     report = (out_dir / 'report.md').read_text()
     assert 'phi=3.142' in report and 'phi=4.712' in report and 'frequency=0.15' in report

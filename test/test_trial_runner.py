@@ -22,7 +22,7 @@ import pytest
 import yaml
 
 sys.path.insert(0, os.path.dirname(__file__))
-from harness import Harness  # noqa: E402,I100
+from harness import Harness, package_env  # noqa: E402,I100
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PY = sys.executable
@@ -31,11 +31,12 @@ BRISK = {'name': 'brisk', 'experiment': 'phase_sweep', 'cycles': 1, 'repeats': 1
          'grid': {'phi': ['pi', '3*pi/2']}}
 
 
-def node_process(module, *params, log):
+def node_process(module, *params, log, cwd):
     command = [PY, '-m', f'periwave_ros.{module}']
     if params:
         command += ['--ros-args'] + [item for p in params for item in ('-p', p)]
-    return subprocess.Popen(command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    return subprocess.Popen(command, cwd=cwd, stdout=log, stderr=subprocess.STDOUT,
+                            env=package_env())
 
 
 class Lines:
@@ -67,14 +68,14 @@ def stack(tmp_path, rclpy_context):
     bus = VirtualBus(list(range(1, 9)), reboot_time=0.05).start()
     log = open(tmp_path / 'nodes.log', 'w')
     processes = [
-        node_process('gait_generator', log=log),
-        node_process('cable_kinematics', log=log),
+        node_process('gait_generator', log=log, cwd=tmp_path),
+        node_process('cable_kinematics', log=log, cwd=tmp_path),
         node_process('dynamixel_bridge', f'port:={bus.device_path}',
                      f'calibration_file:={tmp_path / "calibration.yaml"}',
-                     'packet_timeout_margin:=0.05', log=log),
-        node_process('bag_recorder', 'autostart:=false', log=log),
-        subprocess.Popen([PY, os.path.join(ROOT, 'test', 'pose_publisher.py')], cwd=ROOT,
-                         stdout=log, stderr=subprocess.STDOUT),
+                     'packet_timeout_margin:=0.05', log=log, cwd=tmp_path),
+        node_process('bag_recorder', 'autostart:=false', log=log, cwd=tmp_path),
+        subprocess.Popen([PY, os.path.join(ROOT, 'test', 'pose_publisher.py')], cwd=tmp_path,
+                         stdout=log, stderr=subprocess.STDOUT, env=package_env()),
     ]
     harness = Harness(rclpy_context)
     harness.bridge = harness.collect(String, 'bridge_state', qos=LATCHED)
@@ -114,8 +115,8 @@ def runner(tmp_path, *args):
     path.write_text(yaml.safe_dump({'protocol': BRISK}))
     process = subprocess.Popen(
         [PY, '-m', 'periwave_ros.trial_runner', str(path), '--bag-dir',
-         str(tmp_path / 'bags'), *args], cwd=ROOT, stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+         str(tmp_path / 'bags'), *args], cwd=tmp_path, stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=package_env())
     return process, Lines(process)
 
 
