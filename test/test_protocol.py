@@ -270,3 +270,48 @@ def test_the_tests_pass_in_a_checkout_that_holds_bags_and_a_smoke_folder(tmp_pat
         capture_output=True, text=True, timeout=scaled(180), cwd=clone, env=package_env())
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
     assert '3 passed' in done.stdout, done.stdout[-2000:]
+
+
+def _laughs():
+    lines = ['protocol:', '  name: p', '  cycles: 1', '  notes: &l0 [lol, lol, lol, lol, lol]']
+    lines += [f'  n{i}: &l{i} [*l{i - 1}, *l{i - 1}, *l{i - 1}, *l{i - 1}, *l{i - 1}]'
+              for i in range(1, 12)]  # 5**12 strings once expanded
+    return '\n'.join(lines) + '\n'
+
+
+HEAD = 'protocol:\n  name: p\n  cycles: 1\n'
+# (file name, content, what the one line must say): each hung, crashed or said 6.8 KB before
+HOSTILE = [
+    ('power.yaml', HEAD + '  grid:\n    phi: [9**9**9]\n', 'protocol.grid.phi[0]'),
+    ('laughs.yaml', _laughs(), 'aliases are not accepted'),
+    ('latin1.yaml', HEAD.encode() + b'  description: caf\xe9\n', 'not UTF-8 text'),
+    ('deep.yaml', HEAD + '  notes: ' + '[' * 5000 + ']' * 5000 + '\n', 'nest'),
+    ('minus.yaml', HEAD + '  fixed: {phi: "' + '-' * 200000 + '1"}\n', 'protocol.fixed.phi'),
+    ('grid.yaml', HEAD + '  grid:\n    phi: {from: 0, to: 6.28, step: 0.01}\n'
+     '    a_vert_deg: {from: 30, to: 90, step: 0.1}\n', '629 x 601 = 378029 settings'),
+    ('both.yaml', HEAD + '  fixed: {phi: 1.0}\n  grid:\n    phi: ['
+     + ', '.join(f'{i / 1000:.3f}' for i in range(700)) + ']\n',
+     'protocol.grid.phi: phi is also given in protocol.fixed'),
+    ('digits.yaml', HEAD + '  fixed: {phi: ' + '9' * 5000 + '}\n', 'not a valid value'),
+    ('big.yaml', HEAD + '  notes: "' + 'x' * 300000 + '"\n', 'above the maximum 262144'),
+]
+
+
+@pytest.mark.parametrize('executable', ['trial_runner', 'bringup'])
+@pytest.mark.parametrize('name, content, text', HOSTILE, ids=[h[0] for h in HOSTILE])
+def test_a_hostile_protocol_is_one_line_and_status_2(tmp_path, executable, name, content,
+                                                      text):
+    """``trial_runner FILE --check`` and ``bringup --protocol FILE``: refused at once."""
+    path = tmp_path / name
+    path.write_bytes(content if isinstance(content, bytes) else content.encode())
+    command = ([executable, str(path), '--check'] if executable == 'trial_runner' else
+               [executable, '--protocol', str(path), '--auto'])
+    # a hang or a 2.8 GB expansion fails here, at the timeout, instead of taking the machine
+    result = subprocess.run([sys.executable, '-m', f'periwave_ros.{command[0]}'] + command[1:],
+                            capture_output=True, text=True, timeout=scaled(30), cwd=tmp_path,
+                            env=package_env())
+    assert result.returncode == 2, result.stdout[-2000:] + result.stderr[-2000:]
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1 and len(lines[0]) < 300, result.stderr[-3000:]
+    assert str(path) in lines[0] and text in lines[0], lines[0]
+    assert 'Traceback' not in result.stderr and result.stdout == ''
