@@ -333,6 +333,42 @@ GAIT_OPTIONS = (('frequency', '--frequency'), ('a_vert_deg', '--a-vert-deg'),
                 ('cycles', '--cycles'))
 
 
+def gait_options_given(argv: Sequence[str]) -> List[str]:
+    """Return the gait options written in ``argv`` (bringup's own arguments), as written."""
+    probe = argparse.ArgumentParser(add_help=False)
+    for _, option in GAIT_OPTIONS:
+        probe.add_argument(option, default=argparse.SUPPRESS)
+    try:
+        given, _ = probe.parse_known_args(list(argv))
+    except SystemExit:  # the full parser has accepted argv already; be safe all the same
+        return []
+    return [option for name, option in GAIT_OPTIONS if hasattr(given, name)]
+
+
+def no_operator(args, protocol) -> Optional[str]:
+    """
+    Say why a protocol session cannot run without a terminal to answer it (None if it can).
+
+    Without ``--auto`` each trial waits for Enter; a protocol with an outcome asks y/n after
+    each trial (on the twin, ``--world``, twin/climbed answers). With stdin not a terminal
+    (``< /dev/null``, a pipe, a service manager) nobody can answer: refused at once.
+    """
+    try:
+        terminal = os.isatty(sys.stdin.fileno())
+    except (AttributeError, ValueError, OSError):  # no stdin at all
+        terminal = False
+    if terminal:
+        return None
+    if not args.auto:
+        return ('--protocol without --auto waits for Enter before each trial, and stdin is not '
+                'a terminal: nobody can press it. Pass --auto to start each trial at once')
+    if protocol.outcome != 'none' and not args.world:
+        return (f'protocol {protocol.name} asks the operator for the outcome of each trial '
+                f'({protocol.outcome}), and stdin is not a terminal: nobody can answer. Run '
+                'it from a terminal, or on the twin (--world), whose twin/climbed answers')
+    return None
+
+
 def _refused(option: str, error: ParamError) -> ArgError:
     return ArgError(f'{option} = {error.value!r}: {error.problem}')
 
@@ -509,6 +545,7 @@ GAIT_LEAD_S = 0.0025
 SWITCH_INTERVAL_S = 0.001  # GIL hand-over between the executor threads (Python's default 5 ms)
 SPIN_POLL_S = 0.1  # an idle executor thread looks at its stop flag this often
 RECORDER_CALL_S = 30.0  # the recorder process starts (imports, DDS) within this, loaded
+SPINNERS_STOP_S = 30.0  # an executor thread ends its callback within this, however loaded
 
 
 class Spinners:
@@ -564,15 +601,25 @@ class Spinners:
         """Tell whether every executor thread still spins."""
         return bool(self._threads) and all(t.is_alive() for t in self._threads)
 
-    def shutdown(self, timeout_s: float) -> None:
-        """Let every thread finish its callback and stop, then shut the executors down."""
+    def shutdown(self, timeout_s: float) -> bool:
+        """
+        Let every thread finish its callback and stop, then shut the executors down.
+
+        Ordered: an executor is shut down only once its thread has ended (each gets
+        ``timeout_s``, however loaded the machine). Return whether every thread ended: if one
+        has not, nothing is shut down and the caller must not destroy the nodes it spins
+        (that thread would use them: InvalidHandle).
+        """
         self._stop.set()
         for executor in self._executors.values():
             executor.wake()
         for thread in self._threads:
             thread.join(timeout=timeout_s)
+        if any(thread.is_alive() for thread in self._threads):
+            return False
         for executor in self._executors.values():
             executor.shutdown(timeout_sec=timeout_s)
+        return True
 
 
 def spin_stack(spinners: Spinners, *, gait: Node, kinematics: Node, bridge: Node,
@@ -876,7 +923,7 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
         # a second Ctrl-C or SIGTERM must not cut the clean-up short
         stop.hold()
         # stop the executors first, so no bridge cycle runs while the port closes
-        spinners.shutdown(timeout_s=2.0)
+        stopped = spinners.shutdown(timeout_s=SPINNERS_STOP_S)
         if bridge is not None:
             bridge.close()  # torque off first, port released (idempotent)
         if bridge_process is not None:  # before the bus stops: its exit path turns torque off
@@ -897,14 +944,17 @@ def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
             trial_runner.stop_recorder_process(recorder_process)  # closes its bag cleanly
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
-        for node in nodes:
-            node.destroy_node()
+        if stopped:  # else a thread still spins them: left to the process's exit
+            for node in nodes:
+                node.destroy_node()
         rclpy.try_shutdown(context=context)
         if bus is not None:
             stop_virtual_servos(bus)
     if interrupted is not None:
-        print(f'interrupted by {interrupted}: {torque_text}; '
-              + bag_text(bag_path), file=sys.stderr)
+        bags = bag_text(bag_path) if protocol is None else (
+            f'the trial bags are under {os.path.abspath(args.bag_dir)} (the lines above say '
+            'what became of each)')
+        print(f'interrupted by {interrupted}: {torque_text}; {bags}', file=sys.stderr)
     return status
 
 
@@ -1107,11 +1157,26 @@ def main(argv=None) -> int:
         except (trial_runner.proto.ProtocolError, OSError) as error:
             print(f'[FATAL] protocol refused: {error}', file=sys.stderr)
             return 2
+        given = gait_options_given(own)
+        if given:  # the protocol sets the gait of every trial: these would be ignored
+            print(f'[FATAL] {", ".join(given)} beside --protocol: the protocol sets the gait '
+                  'of each trial (its fixed and grid values); change them in the protocol '
+                  'file, or run one trial without --protocol', file=sys.stderr)
+            return 2
         print(protocol.plan_text(), flush=True)
         if args.check:
             return 0
         if args.no_record:
             print('[FATAL] --no-record: a protocol records one bag per trial', file=sys.stderr)
+            return 2
+        refusal = no_operator(args, protocol)
+        if refusal is not None:
+            print(f'[FATAL] {refusal}', file=sys.stderr)
+            return 2
+        try:  # one session per bag directory, taken before anything starts
+            trial_runner.lock_bag_dir(args.bag_dir)
+        except trial_runner.RunnerError as error:
+            print(f'[FATAL] {error}', file=sys.stderr)
             return 2
         # the gait starts with the first trial's wave (the single-trial options do not apply)
         first = protocol.trials()[0].gait_values

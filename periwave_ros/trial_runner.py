@@ -19,6 +19,7 @@ trials, expected duration); nothing moves and no ROS node is created.
 
 import argparse
 from dataclasses import dataclass, replace
+import fcntl
 import math
 import os
 from pathlib import Path
@@ -51,6 +52,10 @@ from std_srvs.srv import SetBool, Trigger
 FAULT_STATES = ('fault', 'estop', 'port_lost')
 TORQUE_ON_STATES = ('holding', 'running')
 EXIT_OK, EXIT_SOME_ABORTED, EXIT_SETUP, EXIT_STOPPED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+# the calls that close a trial's bag (its record, then the close) wait this long for the
+# recorder: an abort on a loaded machine must still leave the bag marked, not `running`
+CLOSE_CALL_S = 30.0
+SPIN_POLL_S = 0.1  # the session's executor thread looks at its stop flag this often
 
 
 class RunnerError(RuntimeError):
@@ -59,6 +64,45 @@ class RunnerError(RuntimeError):
 
 class TrialAborted(Exception):
     """The current trial ends without a result; the message is the reason stored in its bag."""
+
+
+LOCK_NAME = '.trial_runner.lock'
+_HELD_LOCKS: Dict[str, Any] = {}  # bag directory -> the open, locked file of this process
+
+
+def lock_bag_dir(folder) -> Path:
+    """
+    Take the bag directory for this process's session; raise RunnerError if another has it.
+
+    An exclusive ``flock`` on ``<folder>/.trial_runner.lock`` (made with the folder), held
+    until the process ends; the file names the holder (pid, host, command), so a second
+    runner says who. Two sessions in one folder would collide on bag names and ``analyze``
+    would pool them. Taking it again in the same process is a no-op.
+    """
+    folder = Path(os.path.expanduser(str(folder))).resolve()
+    key = str(folder)
+    if key in _HELD_LOCKS:
+        return folder
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        handle = open(folder / LOCK_NAME, 'a+')
+    except OSError as error:
+        raise RunnerError(f'--bag-dir {folder}: cannot use it: {error.strerror}') from None
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        handle.seek(0)
+        holder = ' '.join(handle.read().split()) or 'pid unknown'
+        handle.close()
+        raise RunnerError(f'--bag-dir {folder} is in use by another trial session ({holder}): '
+                          'wait for it to end, or give this one a --bag-dir of its own') from None
+    handle.seek(0)
+    handle.truncate()
+    command = ' '.join([Path(sys.argv[0]).name] + sys.argv[1:])[:200]
+    handle.write(f'pid {os.getpid()} on {os.uname().nodename}: {command}\n')
+    handle.flush()
+    _HELD_LOCKS[key] = handle
+    return folder
 
 
 class RunnerNode(Node):
@@ -160,11 +204,12 @@ class RunnerNode(Node):
         if not result.successful:
             raise RunnerError(f'{node} refused {values}: {result.reason}')
 
-    def set_parameters_each(self, node: str, values: Dict[str, Any]) -> None:
+    def set_parameters_each(self, node: str, values: Dict[str, Any],
+                            timeout: float = 5.0) -> None:
         """Set parameters one by one (for nodes whose values are independent)."""
         request = SetParameters.Request(
             parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()])
-        results = self.call(SetParameters, f'{node}/set_parameters', request,
+        results = self.call(SetParameters, f'{node}/set_parameters', request, timeout,
                             resend=True).results
         for (name, value), result in zip(values.items(), results):
             if not result.successful:
@@ -244,6 +289,7 @@ class TrialSession:
         self._bag_open = False
         self._current: Optional[proto.Trial] = None
         self._twin = False
+        self._marked = True  # the last abort marked its bag
 
     # -- the session ---------------------------------------------------------------------
     def run(self) -> int:
@@ -278,9 +324,7 @@ class TrialSession:
                                  '(--on-abort stop); fix the cause and run again with --resume')
                         return EXIT_STOPPED
         except KeyboardInterrupt:
-            self._abort_current('interrupted (SIGINT/SIGTERM)')
-            self.out('interrupted: the gait is at rest, the trial bag is closed and marked '
-                     'aborted; --resume repeats only that trial')
+            self.out(self._interrupted())
             return EXIT_INTERRUPTED
         except RunnerError as error:
             self._abort_current(str(error))
@@ -289,6 +333,22 @@ class TrialSession:
         self.out(f'session done: {len(todo) - len(self.aborted)} completed, '
                  f'{len(self.aborted)} aborted, {len(done)} skipped (done before)')
         return EXIT_SOME_ABORTED if self.aborted else EXIT_OK
+
+    def _interrupted(self) -> str:
+        """End the trial under way after a stop signal; say what became of it (only that)."""
+        trial, had_bag = self._current, self._bag_open
+        if trial is None:
+            return ('interrupted between trials: no bag was open; --resume runs the trials '
+                    'not completed')
+        marked = self._abort_current('interrupted (SIGINT/SIGTERM)')
+        if not had_bag:
+            return (f'interrupted before trial {trial.index} recorded anything: no bag was '
+                    'opened for it; --resume runs it')
+        if not marked:
+            return (f'interrupted: trial {trial.index} could not be marked aborted (see the '
+                    'error above); its bag does not count as completed for --resume')
+        return (f'interrupted: the gait is at rest, the bag of trial {trial.index} is closed '
+                'and marked aborted; --resume repeats only that trial')
 
     def _prepare(self) -> None:
         o = self.options
@@ -302,6 +362,7 @@ class TrialSession:
         if o.bag_dir is not None:
             values['output_dir'] = str(Path(o.bag_dir).resolve())
         self.node.set_parameters_each(o.recorder_node, values)
+        lock_bag_dir(self.bag_dir())  # a no-op where main took it (--bag-dir given)
         reset = f'{o.twin_node}/reset'
         self._twin = any(name == reset for name, _ in self.node.get_service_names_and_types())
         if self._twin:
@@ -465,9 +526,14 @@ class TrialSession:
         self.node.gate.clear()
         self.out(f'  place the robot; press Enter (or call /{self.node.get_name()}/next) to '
                  f'start trial {trial.index}')
+        told = False
         while not self.node.gate.is_set():
             if self.stdin is not None and self.stdin.get() is not None:
                 break
+            if not told and (self.stdin is None or self.stdin.closed):
+                told = True  # Enter can never come: say how the gate opens
+                self.out(f'  (stdin is closed: only /{self.node.get_name()}/next opens the gate; '
+                         '--auto starts each trial at once)')
             self._tick(0.05)
 
     def _ask_outcome(self, trial: proto.Trial) -> str:
@@ -514,9 +580,10 @@ class TrialSession:
                                        reason=reason)
         try:
             node.set_parameters_each(o.recorder_node,
-                                     {'trial_metadata': proto.metadata_entries(entries)})
+                                     {'trial_metadata': proto.metadata_entries(entries)},
+                                     timeout=CLOSE_CALL_S)
         finally:
-            reply = node.trigger(f'{o.recorder_node}/stop')
+            reply = node.trigger(f'{o.recorder_node}/stop', timeout=CLOSE_CALL_S)
             self._bag_open = False
         self.out(f'  bag closed ({status}{", " + outcome if outcome else ""}): {reply.message}')
 
@@ -530,15 +597,21 @@ class TrialSession:
                 self._close_bag(trial, proto.STATUS_ABORTED, reason=reason)
             except RunnerError as error:
                 self.out(f'[ERROR] could not mark the bag aborted: {error}')
+                self._marked = False
         self._current = None
         return TrialAborted(reason)
 
-    def _abort_current(self, reason: str) -> None:
-        if self._current is not None:
-            try:
-                self._abort(reason)
-            except (RunnerError, KeyboardInterrupt) as error:
-                self.out(f'[ERROR] clean-up after {reason}: {error}')
+    def _abort_current(self, reason: str) -> bool:
+        """Abort the trial under way, if any; return whether its bag was marked aborted."""
+        if self._current is None:
+            return True
+        self._marked = True
+        try:
+            self._abort(reason)
+        except (RunnerError, KeyboardInterrupt) as error:
+            self.out(f'[ERROR] clean-up after {reason}: {error}')
+            self._marked = False
+        return self._marked
 
     def _rest(self) -> None:
         node = self.node
@@ -617,24 +690,19 @@ def load_protocol(name: str, pose_topic: Optional[str] = None) -> proto.Protocol
 
 
 def run_session(context: Context, protocol: proto.Protocol, options: SessionOptions, *,
-                executor=None, stop: Optional[StopSignals] = None) -> int:
+                stop: Optional[StopSignals] = None) -> int:
     """
     Create the runner node in ``context`` and run the session; return the exit status.
 
-    With ``executor`` (already spinning in another thread, as in bringup) the node is added
-    to it; otherwise an executor of its own spins in a thread for the session. ``stop``: the
+    An executor of its own spins the node in a thread for the session. ``stop``: the
     caller's signal holder; a signal it records ends the session at its next wait (the
     trial is marked aborted, the gait brought to rest).
     """
     node = RunnerNode(pose_topic=protocol.mocap_topic, context=context)
-    own = executor is None
-    spinner = None
-    if own:
-        executor = SingleThreadedExecutor(context=context)
-        spinner = threading.Thread(target=executor.spin, name='executor', daemon=True)
+    executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
-    if spinner is not None:
-        spinner.start()
+    spinner = _SpinThread(executor, context)
+    spinner.start()
     try:
         time.sleep(0.5)  # latched states and the first poses arrive
         session = TrialSession(node, protocol, options,
@@ -643,12 +711,42 @@ def run_session(context: Context, protocol: proto.Protocol, options: SessionOpti
                                    stop is None or stop.requested is None))
         return session.run()
     finally:
-        if own:
-            executor.shutdown(timeout_sec=2.0)
-            spinner.join(timeout=2.0)
-        else:
-            executor.remove_node(node)
-        node.destroy_node()
+        # ordered, whatever the load: the executor thread ends its callback and stops, and
+        # only then are the executor and the node destroyed (executor.shutdown() beside a
+        # thread still in spin() destroys what that thread uses: InvalidHandle)
+        if spinner.stop():
+            executor.shutdown()
+            node.destroy_node()
+        # else: left to the process's exit; destroying them now would pull them from under
+        # the thread
+
+
+class _SpinThread:
+    """Spin an executor on a thread of its own until :meth:`stop`; stop waits for the end."""
+
+    JOIN_S = 30.0  # a callback under way finishes within this, however loaded the machine
+
+    def __init__(self, executor, context: Context):
+        self._executor = executor
+        self._context = context
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, name='executor', daemon=True)
+
+    def start(self) -> None:
+        """Start spinning."""
+        self._thread.start()
+
+    def _spin(self) -> None:
+        # not executor.spin(): its shutdown() does not wait for the thread to leave the wait
+        while not self._stop.is_set() and self._context.ok():
+            self._executor.spin_once(timeout_sec=SPIN_POLL_S)
+
+    def stop(self) -> bool:
+        """Stop the thread and wait for it; return whether it ended (then it holds nothing)."""
+        self._stop.set()
+        self._executor.wake()
+        self._thread.join(timeout=self.JOIN_S)
+        return not self._thread.is_alive()
 
 
 def start_recorder_process(bag_dir: str, ros_args: Optional[List[str]] = None):
@@ -707,6 +805,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     print(protocol.plan_text(), flush=True)
     if args.check:
         return EXIT_OK
+    if args.bag_dir is not None:  # before anything else: one session per bag directory
+        try:
+            lock_bag_dir(args.bag_dir)
+        except RunnerError as error:
+            print(f'[ERROR] {error}', file=sys.stderr)
+            return EXIT_SETUP
     context = Context()
     rclpy.init(args=ros_args, context=context, signal_handler_options=SignalHandlerOptions.NO)
     # SIGINT, SIGTERM and SIGHUP are recorded (the context stays valid); the session sees

@@ -24,6 +24,9 @@ from rclpy.context import Context
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
+sys.path.insert(0, os.path.dirname(__file__))
+from harness import package_env, scaled, wait_for  # noqa: E402,I100
+
 _CLAIMED = []  # lock handles of the extra domain ids, held until the session ends
 
 
@@ -455,3 +458,86 @@ def test_a_second_motor_path_publisher_mid_trial_ends_the_trial(tmp_path, topic,
         first.kill()
         first.communicate(timeout=10)
         kill_marked(env['PERIWAVE_TEST_MARK'])
+
+
+# -- bringup --protocol: what cannot work is refused at once, before anything starts -----------
+
+def protocol_env():
+    """A domain of its own, and the package this test imported (the child runs from tmp)."""
+    env = fresh_domain_env()
+    env['PYTHONPATH'] = package_env()['PYTHONPATH']
+    return env
+
+
+def run_bringup(tmp_path, *options, **run):
+    env = protocol_env()
+    try:
+        result = subprocess.run([sys.executable, '-m', 'periwave_ros.bringup', *options],
+                                capture_output=True, text=True, env=env, cwd=tmp_path,
+                                timeout=scaled(60), **run)
+        # checked at once: nothing may have been started (no bus, no bridge, no recorder)
+        left = marked_processes(env['PERIWAVE_TEST_MARK'])
+    finally:
+        kill_marked(env['PERIWAVE_TEST_MARK'])
+    assert left == [], f'processes started: {describe(left)}'
+    return result
+
+
+@pytest.mark.parametrize('options, expected', [
+    (['--a-vert-deg', '200'], '--a-vert-deg beside --protocol'),
+    (['--phi=1.0', '--cycles', '2'], '--phi, --cycles beside --protocol'),
+    (['--freq', '0.1'], '--frequency beside --protocol'),  # argparse takes the abbreviation
+])
+def test_gait_options_beside_a_protocol_are_refused_not_ignored(tmp_path, options, expected):
+    result = run_bringup(tmp_path, '--protocol', 'smoke', '--check', *options)
+    assert result.returncode == 2, result.stdout[-2000:] + result.stderr[-2000:]
+    assert result.stdout == '' and 'Traceback' not in result.stderr
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1 and expected in lines[0] and 'protocol file' in lines[0], lines
+
+
+@pytest.mark.parametrize('protocol, options, expected', [
+    ('smoke', [], 'Pass --auto'),  # the gate waits for Enter
+    ('climbing', ['--auto'], 'asks the operator for the outcome'),  # y/n after each trial
+])
+def test_a_protocol_with_nobody_at_the_terminal_is_refused_at_once(tmp_path, protocol, options,
+                                                                   expected):
+    result = run_bringup(tmp_path, '--protocol', protocol, '--bag-dir', str(tmp_path / 'bags'),
+                         *options, stdin=subprocess.DEVNULL)
+    output = result.stdout + result.stderr
+    assert result.returncode == 2, output[-3000:]
+    fatal = [line for line in output.splitlines() if line.startswith('[FATAL]')]
+    assert len(fatal) == 1 and expected in fatal[0] and 'stdin is not a terminal' in fatal[0], \
+        output[-3000:]
+    # only what happened: no bag was made, so none is said to be aborted
+    assert 'abort' not in output and 'Traceback' not in output, output[-3000:]
+    assert not (tmp_path / 'bags').exists()
+
+
+def test_a_second_session_on_the_same_bag_dir_is_refused_naming_the_first(tmp_path):
+    bags = tmp_path / 'bags'
+    env = protocol_env()
+    # the first session: no stack in its domain, so it waits (10 s) for the services
+    first = subprocess.Popen([sys.executable, '-m', 'periwave_ros.trial_runner', 'smoke',
+                              '--auto', '--bag-dir', str(bags)], cwd=tmp_path, env=env,
+                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.STDOUT)
+    try:
+        lock = bags / '.trial_runner.lock'
+        wait_for(lambda: lock.exists() and f'pid {first.pid} ' in lock.read_text(), 30,
+                 'the first session to take the bag directory')
+        second = subprocess.run([sys.executable, '-m', 'periwave_ros.trial_runner', 'smoke',
+                                 '--auto', '--bag-dir', str(bags)], capture_output=True,
+                                text=True, cwd=tmp_path, env=env, timeout=scaled(60))
+        assert first.poll() is None, 'the first session ended before the check'
+        beside = run_bringup(tmp_path, '--protocol', 'smoke', '--auto', '--bag-dir', str(bags))
+        assert first.poll() is None, 'the first session ended before the check'
+    finally:
+        first.kill()
+        first.wait(timeout=scaled(10))
+    for result, tag in ((second, '[ERROR]'), (beside, '[FATAL]')):
+        assert result.returncode == 2, result.stdout[-2000:] + result.stderr[-2000:]
+        lines = result.stderr.splitlines()
+        assert len(lines) == 1 and lines[0].startswith(tag), result.stderr[-2000:]
+        assert f'{bags} is in use by another trial session (pid {first.pid} ' in lines[0], lines
+    assert list(bags.iterdir()) == [bags / '.trial_runner.lock']  # no bag of either

@@ -354,8 +354,15 @@ def load(path) -> Protocol:
     where = str(path)
     if path.is_dir():
         raise ProtocolError('', _NO_VALUE, 'is a directory, not a protocol file', where)
-    with open(path, 'rb') as handle:
-        raw = handle.read(MAX_FILE_BYTES + 1)
+    try:
+        with open(path, 'rb') as handle:
+            raw = handle.read(MAX_FILE_BYTES + 1)
+    except OSError as error:
+        hint = (f' (the shipped protocol {path.stem} is given by its name alone: {path.stem})'
+                if isinstance(error, FileNotFoundError) and path.stem in _shipped_names()
+                else '')
+        raise ProtocolError('', _NO_VALUE, f'cannot read it: {error.strerror}{hint}',
+                            where) from None
     if len(raw) > MAX_FILE_BYTES:
         size = path.stat().st_size
         raise ProtocolError('', _NO_VALUE, f'{size} bytes, above the maximum '
@@ -686,17 +693,35 @@ def protocol_dirs() -> List[Path]:
 
 
 def find_protocol(name_or_path: str) -> Path:
-    """Return the file of a protocol given as a path or as a shipped name (``smoke``)."""
+    """
+    Return the file of a protocol given as a path or as a shipped name (``smoke``).
+
+    A bare name (no ``/``, no ``.yaml``) that is not a file here is a shipped protocol: a
+    folder of that name in the working directory (``smoke/``, bags of an earlier run) is not
+    in its way. Anything else is a path. The error says which of the two was tried.
+    """
     path = Path(name_or_path)
-    if path.exists() or path.suffix in ('.yaml', '.yml') or '/' in name_or_path:
+    bare = '/' not in name_or_path and path.suffix not in ('.yaml', '.yml')
+    if path.is_file() or not bare:
+        if path.is_dir():
+            shipped = _shipped_names()
+            hint = (f' (the shipped protocol {path.name} is given by its name alone: '
+                    f'{path.name})' if path.name in shipped else '')
+            raise ProtocolError('', _NO_VALUE, 'is a directory, not a protocol file' + hint,
+                                name_or_path)
         return path
     for folder in protocol_dirs():
         candidate = folder / f'{name_or_path}.yaml'
-        if candidate.exists():
+        if candidate.is_file():
             return candidate
-    shipped = sorted({p.stem for d in protocol_dirs() if d.is_dir() for p in d.glob('*.yaml')})
+    local = ' (the folder of that name here is not a protocol file)' if path.is_dir() else ''
     raise ProtocolError('protocol', name_or_path,
-                        'no such file, nor a shipped protocol (' + ', '.join(shipped) + ')')
+                        'no such file, nor a shipped protocol (' + ', '.join(_shipped_names())
+                        + ')' + local)
+
+
+def _shipped_names() -> List[str]:
+    return sorted({p.stem for d in protocol_dirs() if d.is_dir() for p in d.glob('*.yaml')})
 
 
 # -- progress --------------------------------------------------------------------------------
