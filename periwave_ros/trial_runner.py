@@ -20,12 +20,14 @@ trials, expected duration); nothing moves and no ROS node is created.
 import argparse
 from dataclasses import dataclass, replace
 import fcntl
+import hashlib
 import math
 import os
 from pathlib import Path
 import queue
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from typing import Any, Callable, Dict, List, Optional
@@ -66,28 +68,36 @@ class TrialAborted(Exception):
     """The current trial ends without a result; the message is the reason stored in its bag."""
 
 
-LOCK_NAME = '.trial_runner.lock'
 _HELD_LOCKS: Dict[str, Any] = {}  # bag directory -> the open, locked file of this process
+
+
+def bag_dir_lock_path(folder: Path) -> Path:
+    """Return the lock file of a (resolved) bag directory: outside it, so it holds only bags."""
+    digest = hashlib.sha256(str(folder).encode('utf-8')).hexdigest()[:16]
+    return Path(tempfile.gettempdir()) / 'periwave_trial_sessions' / f'{digest}.lock'
 
 
 def lock_bag_dir(folder) -> Path:
     """
     Take the bag directory for this process's session; raise RunnerError if another has it.
 
-    An exclusive ``flock`` on ``<folder>/.trial_runner.lock`` (made with the folder), held
-    until the process ends; the file names the holder (pid, host, command), so a second
-    runner says who. Two sessions in one folder would collide on bag names and ``analyze``
-    would pool them. Taking it again in the same process is a no-op.
+    An exclusive ``flock`` on a lock file of that directory (:func:`bag_dir_lock_path`, under
+    the machine's temporary directory), held until the process ends; the file names the
+    holder (pid, host, command), so a second session says who. Two sessions in one folder
+    would collide on bag names and ``analyze`` would pool them. Taking it again in the same
+    process is a no-op. (It guards one machine: a folder shared over the network is not.)
     """
     folder = Path(os.path.expanduser(str(folder))).resolve()
     key = str(folder)
     if key in _HELD_LOCKS:
         return folder
+    path = bag_dir_lock_path(folder)
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        handle = open(folder / LOCK_NAME, 'a+')
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handle = open(path, 'a+')
     except OSError as error:
-        raise RunnerError(f'--bag-dir {folder}: cannot use it: {error.strerror}') from None
+        raise RunnerError(f'--bag-dir {folder}: cannot take its lock {path}: '
+                          f'{error.strerror}') from None
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:

@@ -16,6 +16,7 @@ import uuid
 
 from conftest import _claim_domain_id
 from periwave_ros import bringup as bringup_module
+from periwave_ros import trial_runner
 from periwave_ros.core import control_table as ct
 from periwave_ros.core.virtual_bus import VirtualBus
 import pytest
@@ -463,7 +464,7 @@ def test_a_second_motor_path_publisher_mid_trial_ends_the_trial(tmp_path, topic,
 # -- bringup --protocol: what cannot work is refused at once, before anything starts -----------
 
 def protocol_env():
-    """A domain of its own, and the package this test imported (the child runs from tmp)."""
+    """Return a domain of its own, and the package this test imported (for a child in tmp)."""
     env = fresh_domain_env()
     env['PYTHONPATH'] = package_env()['PYTHONPATH']
     return env
@@ -523,7 +524,7 @@ def test_a_second_session_on_the_same_bag_dir_is_refused_naming_the_first(tmp_pa
                              stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                              stderr=subprocess.STDOUT)
     try:
-        lock = bags / '.trial_runner.lock'
+        lock = trial_runner.bag_dir_lock_path(bags.resolve())
         wait_for(lambda: lock.exists() and f'pid {first.pid} ' in lock.read_text(), 30,
                  'the first session to take the bag directory')
         second = subprocess.run([sys.executable, '-m', 'periwave_ros.trial_runner', 'smoke',
@@ -540,4 +541,4 @@ def test_a_second_session_on_the_same_bag_dir_is_refused_naming_the_first(tmp_pa
         lines = result.stderr.splitlines()
         assert len(lines) == 1 and lines[0].startswith(tag), result.stderr[-2000:]
         assert f'{bags} is in use by another trial session (pid {first.pid} ' in lines[0], lines
-    assert list(bags.iterdir()) == [bags / '.trial_runner.lock']  # no bag of either
+    assert not bags.exists() or list(bags.iterdir()) == []  # no bag of either

@@ -7,7 +7,7 @@ import sys
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 # each harness wait times out once, 0.2 s unscaled; the child prints how long each took
-CHILD = '''
+CHILD = """
 import signal, subprocess, sys, time
 sys.path.insert(0, sys.argv[1])
 import harness
@@ -36,7 +36,7 @@ deaf = subprocess.Popen([sys.executable, '-c', 'import signal, time; '
                          'time.sleep(30)'], stdout=subprocess.PIPE, text=True)
 deaf.stdout.readline()
 timed(lambda: harness.interrupt_when(deaf, lambda: True, 5.0, 'start', exit_timeout=0.2))
-'''
+"""
 
 
 def run_child(scale):

@@ -299,8 +299,8 @@ HOSTILE = [
 
 @pytest.mark.parametrize('executable', ['trial_runner', 'bringup'])
 @pytest.mark.parametrize('name, content, text', HOSTILE, ids=[h[0] for h in HOSTILE])
-def test_a_hostile_protocol_is_one_line_and_status_2(tmp_path, executable, name, content,
-                                                      text):
+def test_a_hostile_protocol_is_one_line_and_status_2(tmp_path, executable, name,
+                                                     content, text):
     """``trial_runner FILE --check`` and ``bringup --protocol FILE``: refused at once."""
     path = tmp_path / name
     path.write_bytes(content if isinstance(content, bytes) else content.encode())
@@ -315,3 +315,20 @@ def test_a_hostile_protocol_is_one_line_and_status_2(tmp_path, executable, name,
     assert len(lines) == 1 and len(lines[0]) < 300, result.stderr[-3000:]
     assert str(path) in lines[0] and text in lines[0], lines[0]
     assert 'Traceback' not in result.stderr and result.stdout == ''
+
+
+def test_a_shipped_name_and_a_path_are_told_apart(tmp_path):
+    """A folder named smoke/ here (bags of a smoke run) is not in the way of the shipped one."""
+    (tmp_path / 'smoke').mkdir()
+    by_name = run_check('smoke', cwd=tmp_path)
+    assert by_name.returncode == 0, by_name.stderr
+    shipped = os.path.join('params', 'protocols', 'smoke.yaml')
+    assert by_name.stdout.startswith('protocol smoke (phase_sweep) from ') and \
+        by_name.stdout.splitlines()[0].endswith(shipped), by_name.stdout
+    for given, text in (('./smoke', './smoke: is a directory, not a protocol file (the shipped '
+                         'protocol smoke is given by its name alone: smoke)'),
+                        ('smoke.yaml', 'smoke.yaml: cannot read it: No such file or directory '
+                         '(the shipped protocol smoke is given by its name alone: smoke)')):
+        by_path = run_check(given, cwd=tmp_path)
+        assert by_path.returncode == 2, by_path.stdout + by_path.stderr
+        assert by_path.stderr == f'protocol refused: {text}\n', by_path.stderr

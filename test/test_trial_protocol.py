@@ -172,3 +172,54 @@ def test_resume_after_sigint_repeats_only_the_interrupted_trial(tmp_path, pose_s
     assert sum(1 for r in results if not r.excluded) == 3
     assert [r.excluded for r in results if r.excluded] == [
         'aborted: interrupted (SIGINT/SIGTERM)']
+
+
+def recorder_of(process):
+    """Return the pid of the bag_recorder process that ``process`` (a bringup) started."""
+    for entry in os.listdir('/proc'):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f'/proc/{entry}/cmdline', 'rb') as handle:
+                argv = handle.read().decode(errors='replace').split('\0')
+        except OSError:
+            continue
+        if '--recorder-child' in argv and str(process.pid) in argv:
+            return int(entry)
+    raise AssertionError(f'no recorder process of bringup {process.pid}')
+
+
+def test_sigint_with_a_stalled_recorder_still_leaves_the_bag_aborted(tmp_path):
+    """
+    What a loaded machine does to the recorder, made certain: it answers nothing for 14 s.
+
+    Ctrl-C in the middle of a trial: the session brings the gait to rest, then marks the bag
+    aborted and closes it through the recorder, however late it answers (it gave up after 5 s
+    and left the bag `running`); the shutdown after it is ordered (no InvalidHandle).
+    """
+    process = bringup(tmp_path, protocol_file(tmp_path, ['pi', '3*pi/2']))
+    out = Output(process)
+    try:
+        out.wait('recording to', scaled(180))
+        out.wait('parameters set and read back', scaled(30))
+        time.sleep(1.0)
+        recorder = recorder_of(process)
+        os.kill(recorder, signal.SIGSTOP)
+        try:
+            process.send_signal(signal.SIGINT)
+            time.sleep(14.0)
+        finally:
+            os.kill(recorder, signal.SIGCONT)
+        status = process.wait(timeout=scaled(90))
+    finally:
+        if process.poll() is None:
+            process.kill()
+    out.thread.join(timeout=5)
+    assert status == 130, out.text[-4000:]
+    assert 'Traceback' not in out.text and 'InvalidHandle' not in out.text, out.text[-4000:]
+    assert 'could not' not in out.text, out.text[-4000:]
+    assert 'the bag of trial 1 is closed and marked aborted' in out.text, out.text[-4000:]
+    bags = records(tmp_path / 'bags')
+    assert [(clean, r['status'], r['trial_index']) for _, clean, r in bags] == [
+        (True, 'aborted', '1')], out.text[-4000:]
+    assert 'interrupted' in bags[0][2]['abort_reason']
