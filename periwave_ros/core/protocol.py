@@ -23,7 +23,10 @@ format is described in ``params/protocols/README.md``; an example::
       grid:
         phi: {from: 0, to: 7*pi/4, step: pi/4}
 
-Numbers may be written as arithmetic on ``pi`` (``3*pi/2``). Nothing here imports rclpy.
+Numbers may be written as arithmetic on ``pi`` (``3*pi/2``). A file is bounded before any of
+its values is built (size, UTF-8, nesting depth, no YAML aliases), and so is the arithmetic and
+the number of grid settings (counted first): a hostile file is refused in milliseconds with one
+line naming it. Nothing here imports rclpy.
 """
 
 import ast
