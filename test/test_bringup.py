@@ -57,7 +57,7 @@ def read_until(process, prefix, timeout=60.0):
     text and its newline separately, so another process's line can land between them.
     """
     lines = []
-    deadline = time.monotonic() + timeout
+    deadline = time.monotonic() + scaled(timeout)
     for line in process.stdout:
         lines.append(line)
         if prefix in line:
@@ -110,7 +110,7 @@ def kill_marked(mark):
 
 
 def wait_gone(mark, timeout):
-    deadline = time.monotonic() + timeout
+    deadline = time.monotonic() + scaled(timeout)
     while marked_processes(mark) and time.monotonic() < deadline:
         time.sleep(0.05)
     return marked_processes(mark)
@@ -126,7 +126,7 @@ def reap(process, mark):
     """Kill ``process`` and every process of ``mark`` (first: one would hold the pipe open)."""
     process.kill()
     kill_marked(mark)
-    process.communicate(timeout=10)
+    process.communicate(timeout=scaled(10))
 
 
 # -- bad options: one line naming the value and the bound, status 2, nothing started -----------
@@ -161,7 +161,7 @@ def test_a_bad_option_is_one_line_with_value_and_bound(tmp_path, options, expect
     try:
         result = subprocess.run(
             [sys.executable, '-m', 'periwave_ros.bringup', '--no-record'] + options,
-            capture_output=True, text=True, env=env, timeout=120)
+            capture_output=True, text=True, env=env, timeout=scaled(120))
         output = result.stdout + result.stderr
         assert result.returncode == 2, output[-3000:]
         lines = [line for line in output.splitlines() if line.strip()]
@@ -182,7 +182,7 @@ def test_an_early_error_leaves_no_virtual_bus_behind(tmp_path, ros_args, expecte
     try:
         result = subprocess.run(
             [sys.executable, '-m', 'periwave_ros.bringup', '--no-record', '--ros-args']
-            + ros_args, capture_output=True, text=True, env=env, timeout=120)
+            + ros_args, capture_output=True, text=True, env=env, timeout=scaled(120))
         output = result.stdout + result.stderr
         # checked at once: bringup itself must have stopped the bus before it returned
         left = marked_processes(env['PERIWAVE_TEST_MARK'])
@@ -216,7 +216,7 @@ def test_sigkill_of_bringup_takes_the_virtual_bus_and_the_bridge_with_it(tmp_pat
         assert any('virtual_servos' in row for row in children), children
         assert any(bringup_module.BRIDGE_CHILD in row for row in children), children
         process.kill()
-        process.wait(timeout=10)
+        process.wait(timeout=scaled(10))
         assert_all_gone(mark, 'SIGKILL of bringup')
     finally:
         reap(process, mark)
@@ -236,8 +236,8 @@ def test_sigkill_of_bringup_mid_trial_leaves_every_servo_with_torque_off(tmp_pat
         read_until(process, 'walking')
         assert [bus.axis(i).register(ct.TORQUE_ENABLE) for i in bus.ids] == [1] * 8
         process.kill()
-        process.wait(timeout=10)
-        deadline = time.monotonic() + 15.0
+        process.wait(timeout=scaled(10))
+        deadline = time.monotonic() + scaled(15.0)
         torque = None
         while time.monotonic() < deadline:
             torque = [bus.axis(i).register(ct.TORQUE_ENABLE) for i in bus.ids]
@@ -271,7 +271,7 @@ def test_a_bridge_process_that_dies_mid_trial_ends_the_trial_with_torque_off(tmp
         for dxl_id in silent:
             bus.set_silent(dxl_id)  # stops answering: it cannot be confirmed, nor reached
         os.kill(bridge[0], signal.SIGKILL)
-        rest, _ = process.communicate(timeout=60)
+        rest, _ = process.communicate(timeout=scaled(60))
         output = ''.join(lines) + rest
         assert process.returncode == 1, output[-3000:]
         assert ('fault during the trial: the dynamixel_bridge process ended (exit status -9)'
@@ -308,7 +308,7 @@ def test_the_bridges_exit_status_says_whether_torque_off_was_confirmed(tmp_path,
         for dxl_id in silent:
             bus.set_silent(dxl_id)  # a servo that no longer answers: its torque off unconfirmed
         process.send_signal(signal.SIGTERM)
-        rest, _ = process.communicate(timeout=30)
+        rest, _ = process.communicate(timeout=scaled(30))
         output = ''.join(lines) + rest
         assert process.returncode == status, output[-3000:]
         expected = 'torque off not confirmed' if silent else 'torque off on every servo'
@@ -351,13 +351,13 @@ def test_signals_end_nodes_started_from_a_script_cleanly(tmp_path):
         for process, signum, _ in processes:
             process.send_signal(signum)
         for process, signum, what in processes:
-            output, _ = process.communicate(timeout=30)
+            output, _ = process.communicate(timeout=scaled(30))
             assert process.returncode == 0, f'{what} ({signum.name}): {output[-2000:]}'
             assert 'Traceback' not in output and 'RCLError' not in output, f'{what}: {output}'
     finally:
         for process, _, _ in processes:
             process.kill()
-            process.communicate(timeout=10)
+            process.communicate(timeout=scaled(10))
 
 
 # -- two stacks in one domain -----------------------------------------------------------------
@@ -369,7 +369,7 @@ def test_a_second_bringup_in_the_domain_is_refused_and_the_first_walks_on(tmp_pa
         lines = read_until(first, 'walking')
         second = subprocess.run(
             [sys.executable, '-m', 'periwave_ros.bringup', '--no-record', '--cycles', '1'],
-            capture_output=True, text=True, env=env, timeout=60)
+            capture_output=True, text=True, env=env, timeout=scaled(60))
         refusal = second.stdout + second.stderr
         assert second.returncode == 2, refusal[-6000:]
         assert 'another periwave stack is in ROS_DOMAIN_ID' in refusal, refusal[-3000:]
@@ -382,13 +382,13 @@ def test_a_second_bringup_in_the_domain_is_refused_and_the_first_walks_on(tmp_pa
                  if what in refusal]
         assert len(named) >= 3, refusal[-3000:]
         assert 'virtual servo bus' not in refusal  # refused before anything started
-        rest, _ = first.communicate(timeout=90)
+        rest, _ = first.communicate(timeout=scaled(90))
         output = ''.join(lines) + rest
         assert first.returncode == 0, output[-3000:]
         assert 'faults: none' in output
     finally:
         first.kill()
-        first.communicate(timeout=10)
+        first.communicate(timeout=scaled(10))
         kill_marked(env['PERIWAVE_TEST_MARK'])
 
 
@@ -400,7 +400,7 @@ def test_a_standalone_gait_generator_is_found_and_the_opt_in_starts_anyway(tmp_p
         read_until(gait, '[INFO]')
         refused = subprocess.run(
             [sys.executable, '-m', 'periwave_ros.bringup', '--no-record', '--cycles', '1'],
-            capture_output=True, text=True, env=env, timeout=60)
+            capture_output=True, text=True, env=env, timeout=scaled(60))
         text = refused.stdout + refused.stderr
         assert refused.returncode == 2, text[-3000:]
         assert 'node /gait_generator' in text and '/joint_targets' in text, text[-3000:]
@@ -409,7 +409,7 @@ def test_a_standalone_gait_generator_is_found_and_the_opt_in_starts_anyway(tmp_p
         lines = read_until(shared, 'virtual servo bus')
         assert any('--allow-shared-domain: starting anyway' in line for line in lines), lines
         # bringup's own gait then refuses to run beside the other one: one line, no traceback
-        rest, _ = shared.communicate(timeout=60)
+        rest, _ = shared.communicate(timeout=scaled(60))
         assert shared.returncode == 2, ''.join(lines) + rest
         assert 'Traceback' not in rest, rest[-3000:]
         assert '[FATAL] another node named /gait_generator is already running' in rest, rest
@@ -417,7 +417,7 @@ def test_a_standalone_gait_generator_is_found_and_the_opt_in_starts_anyway(tmp_p
         for process in (gait,) + ((shared,) if 'shared' in locals() else ()):
             process.send_signal(signal.SIGINT)
             try:
-                process.communicate(timeout=20)
+                process.communicate(timeout=scaled(20))
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.communicate()
@@ -441,7 +441,7 @@ def test_a_second_motor_path_publisher_mid_trial_ends_the_trial(tmp_path, topic,
         lines = read_until(first, 'walking')
         intruder = Node('intruder', context=context)
         intruder.create_publisher(JointState, topic, 10)  # it need not even publish
-        rest, _ = first.communicate(timeout=60)
+        rest, _ = first.communicate(timeout=scaled(60))
         output = ''.join(lines) + rest
         assert first.returncode == 1, output[-3000:]
         fault = [line for line in output.splitlines()
@@ -457,7 +457,7 @@ def test_a_second_motor_path_publisher_mid_trial_ends_the_trial(tmp_path, topic,
             intruder.destroy_node()
         rclpy.try_shutdown(context=context)
         first.kill()
-        first.communicate(timeout=10)
+        first.communicate(timeout=scaled(10))
         kill_marked(env['PERIWAVE_TEST_MARK'])
 
 

@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 
+from harness import scaled
 from periwave_ros.core.bag import open_bag
 import pytest
 from test_bringup import fresh_domain_env
@@ -43,7 +44,7 @@ def trial(tmp_path_factory):
     home = tmp_path / 'home'
     home.mkdir()
     process = bringup(tmp_path, env=fresh_domain_env(HOME=str(home)))
-    output, _ = process.communicate(timeout=120)
+    output, _ = process.communicate(timeout=scaled(120))
     match = re.search(r'^bag: (\S+)', output, re.MULTILINE)
     return process.returncode, output, match.group(1) if match else None, home
 
@@ -114,7 +115,7 @@ def test_ctrl_c_in_a_terminal_ends_cleanly_with_one_true_line(tmp_path):
     # ("interrupted: torque off, bag closed" followed by "torque off not confirmed ... port
     # lost"). The bus now runs in a session of its own and stops after the bridge.
     process = bringup(tmp_path, '--cycles', '5', start_new_session=True)
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + scaled(60)
     lines = []
     for line in process.stdout:  # wait until the gait walks
         lines.append(line)
@@ -122,7 +123,7 @@ def test_ctrl_c_in_a_terminal_ends_cleanly_with_one_true_line(tmp_path):
             break
     time.sleep(2.0)
     os.killpg(process.pid, signal.SIGINT)  # what the terminal does
-    rest, _ = process.communicate(timeout=30)
+    rest, _ = process.communicate(timeout=scaled(30))
     output = ''.join(lines) + rest
     assert process.returncode == 130, output[-3000:]
     assert 'torque off on every servo' in output  # the bridge's close() ran, and confirmed

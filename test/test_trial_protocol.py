@@ -46,7 +46,7 @@ def pose_source(tmp_path):
                                 str(SPEED)], cwd=tmp_path, env=package_env())
     yield process
     process.terminate()
-    process.wait(timeout=10)
+    process.wait(timeout=scaled(10))
 
 
 def bringup(tmp_path, protocol, *extra):
@@ -76,7 +76,7 @@ class Output:
             self.lines.append(line.rstrip('\n'))
 
     def wait(self, text, timeout):
-        deadline = time.monotonic() + timeout
+        deadline = time.monotonic() + scaled(timeout)
         while time.monotonic() < deadline:
             if any(text in line for line in self.lines):
                 return
@@ -99,7 +99,7 @@ def records(folder):
 def run_to_end(process, timeout=240.0):
     """Read a bringup to its end; fail unless it exits 0; return its Output."""
     out = Output(process)
-    status = process.wait(timeout=timeout)
+    status = process.wait(timeout=scaled(timeout))
     out.thread.join(timeout=5)
     assert status == 0, out.text[-4000:]
     return out
@@ -146,7 +146,7 @@ def test_resume_after_sigint_repeats_only_the_interrupted_trial(tmp_path, pose_s
             time.sleep(0.05)
         time.sleep(3.0)  # ... and the middle of its cycle
         process.send_signal(signal.SIGINT)
-        status = process.wait(timeout=60)
+        status = process.wait(timeout=scaled(60))
     finally:
         if process.poll() is None:
             process.kill()
@@ -200,8 +200,8 @@ def test_sigint_with_a_stalled_recorder_still_leaves_the_bag_aborted(tmp_path):
     process = bringup(tmp_path, protocol_file(tmp_path, ['pi', '3*pi/2']))
     out = Output(process)
     try:
-        out.wait('recording to', scaled(180))
-        out.wait('parameters set and read back', scaled(30))
+        out.wait('recording to', 180)
+        out.wait('parameters set and read back', 30)
         time.sleep(1.0)
         recorder = recorder_of(process)
         os.kill(recorder, signal.SIGSTOP)

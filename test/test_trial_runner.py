@@ -22,7 +22,7 @@ import pytest
 import yaml
 
 sys.path.insert(0, os.path.dirname(__file__))
-from harness import Harness, package_env  # noqa: E402,I100
+from harness import Harness, package_env, scaled  # noqa: E402,I100
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PY = sys.executable
@@ -52,7 +52,7 @@ class Lines:
             self.lines.append(line.rstrip('\n'))
 
     def wait(self, text, timeout):
-        deadline = time.monotonic() + timeout
+        deadline = time.monotonic() + scaled(timeout)
         while time.monotonic() < deadline:
             if any(text in line for line in self.lines):
                 return next(line for line in self.lines if text in line)
@@ -92,7 +92,7 @@ def stack(tmp_path, rclpy_context):
             process.terminate()
         for process in processes:
             try:
-                process.wait(timeout=10)
+                process.wait(timeout=scaled(10))
             except subprocess.TimeoutExpired:
                 process.kill()
         log.close()
@@ -153,7 +153,7 @@ def test_servo_fault_mid_trial_aborts_that_trial_and_loses_nothing_else(stack, t
                          'torque on after the reboot')
         assert stack.call(Trigger, '/trial_runner/next', Trigger.Request()).success
         out.wait('session done: 1 completed, 1 aborted', 60)
-        assert process.wait(timeout=30) == 1  # some trials aborted
+        assert process.wait(timeout=scaled(30)) == 1  # some trials aborted
     finally:
         if process.poll() is None:
             process.kill()
