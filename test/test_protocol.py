@@ -297,8 +297,14 @@ HOSTILE = [
 ]
 
 
-@pytest.mark.parametrize('executable', ['trial_runner', 'bringup'])
-@pytest.mark.parametrize('name, content, text', HOSTILE, ids=[h[0] for h in HOSTILE])
+# every file through trial_runner; bringup loads with the same loader, so four of them there
+CASES = [('trial_runner',) + h for h in HOSTILE] + [
+    ('bringup',) + h for h in HOSTILE if h[0] in ('power.yaml', 'laughs.yaml', 'deep.yaml',
+                                                   'grid.yaml')]
+
+
+@pytest.mark.parametrize('executable, name, content, text', CASES,
+                         ids=[f'{c[0]}-{c[1]}' for c in CASES])
 def test_a_hostile_protocol_is_one_line_and_status_2(tmp_path, executable, name,
                                                      content, text):
     """``trial_runner FILE --check`` and ``bringup --protocol FILE``: refused at once."""
