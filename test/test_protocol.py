@@ -298,9 +298,9 @@ HOSTILE = [
 
 
 # every file through trial_runner; bringup loads with the same loader, so four of them there
+THROUGH_BRINGUP = ('power.yaml', 'laughs.yaml', 'deep.yaml', 'grid.yaml')
 CASES = [('trial_runner',) + h for h in HOSTILE] + [
-    ('bringup',) + h for h in HOSTILE if h[0] in ('power.yaml', 'laughs.yaml', 'deep.yaml',
-                                                   'grid.yaml')]
+    ('bringup',) + h for h in HOSTILE if h[0] in THROUGH_BRINGUP]
 
 
 @pytest.mark.parametrize('executable, name, content, text', CASES,
