@@ -16,6 +16,7 @@ import uuid
 
 from conftest import _claim_domain_id
 from periwave_ros import bringup as bringup_module
+from periwave_ros import trial_runner
 from periwave_ros.core import control_table as ct
 from periwave_ros.core.virtual_bus import VirtualBus
 import pytest
@@ -23,6 +24,9 @@ import rclpy
 from rclpy.context import Context
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
+
+sys.path.insert(0, os.path.dirname(__file__))
+from harness import package_env, scaled, wait_for  # noqa: E402,I100
 
 _CLAIMED = []  # lock handles of the extra domain ids, held until the session ends
 
@@ -53,7 +57,7 @@ def read_until(process, prefix, timeout=60.0):
     text and its newline separately, so another process's line can land between them.
     """
     lines = []
-    deadline = time.monotonic() + timeout
+    deadline = time.monotonic() + scaled(timeout)
     for line in process.stdout:
         lines.append(line)
         if prefix in line:
@@ -106,7 +110,7 @@ def kill_marked(mark):
 
 
 def wait_gone(mark, timeout):
-    deadline = time.monotonic() + timeout
+    deadline = time.monotonic() + scaled(timeout)
     while marked_processes(mark) and time.monotonic() < deadline:
         time.sleep(0.05)
     return marked_processes(mark)
@@ -122,7 +126,7 @@ def reap(process, mark):
     """Kill ``process`` and every process of ``mark`` (first: one would hold the pipe open)."""
     process.kill()
     kill_marked(mark)
-    process.communicate(timeout=10)
+    process.communicate(timeout=scaled(10))
 
 
 # -- bad options: one line naming the value and the bound, status 2, nothing started -----------
@@ -157,7 +161,7 @@ def test_a_bad_option_is_one_line_with_value_and_bound(tmp_path, options, expect
     try:
         result = subprocess.run(
             [sys.executable, '-m', 'periwave_ros.bringup', '--no-record'] + options,
-            capture_output=True, text=True, env=env, timeout=120)
+            capture_output=True, text=True, env=env, timeout=scaled(120))
         output = result.stdout + result.stderr
         assert result.returncode == 2, output[-3000:]
         lines = [line for line in output.splitlines() if line.strip()]
@@ -178,7 +182,7 @@ def test_an_early_error_leaves_no_virtual_bus_behind(tmp_path, ros_args, expecte
     try:
         result = subprocess.run(
             [sys.executable, '-m', 'periwave_ros.bringup', '--no-record', '--ros-args']
-            + ros_args, capture_output=True, text=True, env=env, timeout=120)
+            + ros_args, capture_output=True, text=True, env=env, timeout=scaled(120))
         output = result.stdout + result.stderr
         # checked at once: bringup itself must have stopped the bus before it returned
         left = marked_processes(env['PERIWAVE_TEST_MARK'])
@@ -212,7 +216,7 @@ def test_sigkill_of_bringup_takes_the_virtual_bus_and_the_bridge_with_it(tmp_pat
         assert any('virtual_servos' in row for row in children), children
         assert any(bringup_module.BRIDGE_CHILD in row for row in children), children
         process.kill()
-        process.wait(timeout=10)
+        process.wait(timeout=scaled(10))
         assert_all_gone(mark, 'SIGKILL of bringup')
     finally:
         reap(process, mark)
@@ -232,8 +236,8 @@ def test_sigkill_of_bringup_mid_trial_leaves_every_servo_with_torque_off(tmp_pat
         read_until(process, 'walking')
         assert [bus.axis(i).register(ct.TORQUE_ENABLE) for i in bus.ids] == [1] * 8
         process.kill()
-        process.wait(timeout=10)
-        deadline = time.monotonic() + 15.0
+        process.wait(timeout=scaled(10))
+        deadline = time.monotonic() + scaled(15.0)
         torque = None
         while time.monotonic() < deadline:
             torque = [bus.axis(i).register(ct.TORQUE_ENABLE) for i in bus.ids]
@@ -267,7 +271,7 @@ def test_a_bridge_process_that_dies_mid_trial_ends_the_trial_with_torque_off(tmp
         for dxl_id in silent:
             bus.set_silent(dxl_id)  # stops answering: it cannot be confirmed, nor reached
         os.kill(bridge[0], signal.SIGKILL)
-        rest, _ = process.communicate(timeout=60)
+        rest, _ = process.communicate(timeout=scaled(60))
         output = ''.join(lines) + rest
         assert process.returncode == 1, output[-3000:]
         assert ('fault during the trial: the dynamixel_bridge process ended (exit status -9)'
@@ -304,7 +308,7 @@ def test_the_bridges_exit_status_says_whether_torque_off_was_confirmed(tmp_path,
         for dxl_id in silent:
             bus.set_silent(dxl_id)  # a servo that no longer answers: its torque off unconfirmed
         process.send_signal(signal.SIGTERM)
-        rest, _ = process.communicate(timeout=30)
+        rest, _ = process.communicate(timeout=scaled(30))
         output = ''.join(lines) + rest
         assert process.returncode == status, output[-3000:]
         expected = 'torque off not confirmed' if silent else 'torque off on every servo'
@@ -347,13 +351,13 @@ def test_signals_end_nodes_started_from_a_script_cleanly(tmp_path):
         for process, signum, _ in processes:
             process.send_signal(signum)
         for process, signum, what in processes:
-            output, _ = process.communicate(timeout=30)
+            output, _ = process.communicate(timeout=scaled(30))
             assert process.returncode == 0, f'{what} ({signum.name}): {output[-2000:]}'
             assert 'Traceback' not in output and 'RCLError' not in output, f'{what}: {output}'
     finally:
         for process, _, _ in processes:
             process.kill()
-            process.communicate(timeout=10)
+            process.communicate(timeout=scaled(10))
 
 
 # -- two stacks in one domain -----------------------------------------------------------------
@@ -365,7 +369,7 @@ def test_a_second_bringup_in_the_domain_is_refused_and_the_first_walks_on(tmp_pa
         lines = read_until(first, 'walking')
         second = subprocess.run(
             [sys.executable, '-m', 'periwave_ros.bringup', '--no-record', '--cycles', '1'],
-            capture_output=True, text=True, env=env, timeout=60)
+            capture_output=True, text=True, env=env, timeout=scaled(60))
         refusal = second.stdout + second.stderr
         assert second.returncode == 2, refusal[-6000:]
         assert 'another periwave stack is in ROS_DOMAIN_ID' in refusal, refusal[-3000:]
@@ -378,13 +382,13 @@ def test_a_second_bringup_in_the_domain_is_refused_and_the_first_walks_on(tmp_pa
                  if what in refusal]
         assert len(named) >= 3, refusal[-3000:]
         assert 'virtual servo bus' not in refusal  # refused before anything started
-        rest, _ = first.communicate(timeout=90)
+        rest, _ = first.communicate(timeout=scaled(90))
         output = ''.join(lines) + rest
         assert first.returncode == 0, output[-3000:]
         assert 'faults: none' in output
     finally:
         first.kill()
-        first.communicate(timeout=10)
+        first.communicate(timeout=scaled(10))
         kill_marked(env['PERIWAVE_TEST_MARK'])
 
 
@@ -396,7 +400,7 @@ def test_a_standalone_gait_generator_is_found_and_the_opt_in_starts_anyway(tmp_p
         read_until(gait, '[INFO]')
         refused = subprocess.run(
             [sys.executable, '-m', 'periwave_ros.bringup', '--no-record', '--cycles', '1'],
-            capture_output=True, text=True, env=env, timeout=60)
+            capture_output=True, text=True, env=env, timeout=scaled(60))
         text = refused.stdout + refused.stderr
         assert refused.returncode == 2, text[-3000:]
         assert 'node /gait_generator' in text and '/joint_targets' in text, text[-3000:]
@@ -405,7 +409,7 @@ def test_a_standalone_gait_generator_is_found_and_the_opt_in_starts_anyway(tmp_p
         lines = read_until(shared, 'virtual servo bus')
         assert any('--allow-shared-domain: starting anyway' in line for line in lines), lines
         # bringup's own gait then refuses to run beside the other one: one line, no traceback
-        rest, _ = shared.communicate(timeout=60)
+        rest, _ = shared.communicate(timeout=scaled(60))
         assert shared.returncode == 2, ''.join(lines) + rest
         assert 'Traceback' not in rest, rest[-3000:]
         assert '[FATAL] another node named /gait_generator is already running' in rest, rest
@@ -413,7 +417,7 @@ def test_a_standalone_gait_generator_is_found_and_the_opt_in_starts_anyway(tmp_p
         for process in (gait,) + ((shared,) if 'shared' in locals() else ()):
             process.send_signal(signal.SIGINT)
             try:
-                process.communicate(timeout=20)
+                process.communicate(timeout=scaled(20))
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.communicate()
@@ -437,7 +441,7 @@ def test_a_second_motor_path_publisher_mid_trial_ends_the_trial(tmp_path, topic,
         lines = read_until(first, 'walking')
         intruder = Node('intruder', context=context)
         intruder.create_publisher(JointState, topic, 10)  # it need not even publish
-        rest, _ = first.communicate(timeout=60)
+        rest, _ = first.communicate(timeout=scaled(60))
         output = ''.join(lines) + rest
         assert first.returncode == 1, output[-3000:]
         fault = [line for line in output.splitlines()
@@ -453,5 +457,88 @@ def test_a_second_motor_path_publisher_mid_trial_ends_the_trial(tmp_path, topic,
             intruder.destroy_node()
         rclpy.try_shutdown(context=context)
         first.kill()
-        first.communicate(timeout=10)
+        first.communicate(timeout=scaled(10))
         kill_marked(env['PERIWAVE_TEST_MARK'])
+
+
+# -- bringup --protocol: what cannot work is refused at once, before anything starts -----------
+
+def protocol_env():
+    """Return a domain of its own, and the package this test imported (for a child in tmp)."""
+    env = fresh_domain_env()
+    env['PYTHONPATH'] = package_env()['PYTHONPATH']
+    return env
+
+
+def run_bringup(tmp_path, *options, **run):
+    env = protocol_env()
+    try:
+        result = subprocess.run([sys.executable, '-m', 'periwave_ros.bringup', *options],
+                                capture_output=True, text=True, env=env, cwd=tmp_path,
+                                timeout=scaled(60), **run)
+        # checked at once: nothing may have been started (no bus, no bridge, no recorder)
+        left = marked_processes(env['PERIWAVE_TEST_MARK'])
+    finally:
+        kill_marked(env['PERIWAVE_TEST_MARK'])
+    assert left == [], f'processes started: {describe(left)}'
+    return result
+
+
+@pytest.mark.parametrize('options, expected', [
+    (['--a-vert-deg', '200'], '--a-vert-deg beside --protocol'),
+    (['--phi=1.0', '--cycles', '2'], '--phi, --cycles beside --protocol'),
+    (['--freq', '0.1'], '--frequency beside --protocol'),  # argparse takes the abbreviation
+])
+def test_gait_options_beside_a_protocol_are_refused_not_ignored(tmp_path, options, expected):
+    result = run_bringup(tmp_path, '--protocol', 'smoke', '--check', *options)
+    assert result.returncode == 2, result.stdout[-2000:] + result.stderr[-2000:]
+    assert result.stdout == '' and 'Traceback' not in result.stderr
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1 and expected in lines[0] and 'protocol file' in lines[0], lines
+
+
+@pytest.mark.parametrize('protocol, options, expected', [
+    ('smoke', [], 'Pass --auto'),  # the gate waits for Enter
+    ('climbing', ['--auto'], 'asks the operator for the outcome'),  # y/n after each trial
+])
+def test_a_protocol_with_nobody_at_the_terminal_is_refused_at_once(tmp_path, protocol, options,
+                                                                   expected):
+    result = run_bringup(tmp_path, '--protocol', protocol, '--bag-dir', str(tmp_path / 'bags'),
+                         *options, stdin=subprocess.DEVNULL)
+    output = result.stdout + result.stderr
+    assert result.returncode == 2, output[-3000:]
+    fatal = [line for line in output.splitlines() if line.startswith('[FATAL]')]
+    assert len(fatal) == 1 and expected in fatal[0] and 'stdin is not a terminal' in fatal[0], \
+        output[-3000:]
+    # only what happened: no bag was made, so none is said to be aborted
+    assert 'abort' not in output and 'Traceback' not in output, output[-3000:]
+    assert not (tmp_path / 'bags').exists()
+
+
+def test_a_second_session_on_the_same_bag_dir_is_refused_naming_the_first(tmp_path):
+    bags = tmp_path / 'bags'
+    env = protocol_env()
+    # the first session: no stack in its domain, so it waits (10 s) for the services
+    first = subprocess.Popen([sys.executable, '-m', 'periwave_ros.trial_runner', 'smoke',
+                              '--auto', '--bag-dir', str(bags)], cwd=tmp_path, env=env,
+                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.STDOUT)
+    try:
+        lock = trial_runner.bag_dir_lock_path(bags.resolve())
+        wait_for(lambda: lock.exists() and f'pid {first.pid} ' in lock.read_text(), 30,
+                 'the first session to take the bag directory')
+        second = subprocess.run([sys.executable, '-m', 'periwave_ros.trial_runner', 'smoke',
+                                 '--auto', '--bag-dir', str(bags)], capture_output=True,
+                                text=True, cwd=tmp_path, env=env, timeout=scaled(60))
+        assert first.poll() is None, 'the first session ended before the check'
+        beside = run_bringup(tmp_path, '--protocol', 'smoke', '--auto', '--bag-dir', str(bags))
+        assert first.poll() is None, 'the first session ended before the check'
+    finally:
+        first.kill()
+        first.wait(timeout=scaled(10))
+    for result, tag in ((second, '[ERROR]'), (beside, '[FATAL]')):
+        assert result.returncode == 2, result.stdout[-2000:] + result.stderr[-2000:]
+        lines = result.stderr.splitlines()
+        assert len(lines) == 1 and lines[0].startswith(tag), result.stderr[-2000:]
+        assert f'{bags} is in use by another trial session (pid {first.pid} ' in lines[0], lines
+    assert not bags.exists() or list(bags.iterdir()) == []  # no bag of either

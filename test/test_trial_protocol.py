@@ -22,6 +22,9 @@ from periwave_ros.core.bag import open_bag, parameter_timeline
 import pytest
 import yaml
 
+sys.path.insert(0, os.path.dirname(__file__))
+from harness import package_env, scaled  # noqa: E402,I100
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SPEED = 0.05  # m/s, the test pose publisher
 FREQUENCY = 0.15
@@ -38,12 +41,12 @@ def protocol_file(tmp_path, phis):
 
 
 @pytest.fixture
-def pose_source():
+def pose_source(tmp_path):
     process = subprocess.Popen([sys.executable, os.path.join(ROOT, 'test', 'pose_publisher.py'),
-                                str(SPEED)], cwd=ROOT)
+                                str(SPEED)], cwd=tmp_path, env=package_env())
     yield process
     process.terminate()
-    process.wait(timeout=10)
+    process.wait(timeout=scaled(10))
 
 
 def bringup(tmp_path, protocol, *extra):
@@ -56,8 +59,8 @@ def bringup(tmp_path, protocol, *extra):
                # now and then, which the default servo_lost_timeout (0.3 s) reports as lost
                # servos. This test is about the protocol's bags, not the bridge's timing.
                '--ros-args', '-p', 'servo_lost_timeout:=2.0', '-p', 'packet_timeout_margin:=0.05']
-    return subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, env=dict(os.environ, HOME=str(home)))
+    return subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=package_env(HOME=str(home)))
 
 
 class Output:
@@ -73,7 +76,7 @@ class Output:
             self.lines.append(line.rstrip('\n'))
 
     def wait(self, text, timeout):
-        deadline = time.monotonic() + timeout
+        deadline = time.monotonic() + scaled(timeout)
         while time.monotonic() < deadline:
             if any(text in line for line in self.lines):
                 return
@@ -96,7 +99,7 @@ def records(folder):
 def run_to_end(process, timeout=240.0):
     """Read a bringup to its end; fail unless it exits 0; return its Output."""
     out = Output(process)
-    status = process.wait(timeout=timeout)
+    status = process.wait(timeout=scaled(timeout))
     out.thread.join(timeout=5)
     assert status == 0, out.text[-4000:]
     return out
@@ -125,7 +128,8 @@ def test_bringup_protocol_one_bag_per_trial_and_analyze_reads_what_ran(tmp_path,
     out_dir = tmp_path / 'out'
     command = [sys.executable, '-m', 'periwave_ros.analyze', str(tmp_path / 'bags'), '--out',
                str(out_dir)]
-    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    done = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True,
+                          timeout=scaled(120), env=package_env())
     assert done.returncode == 0, done.stderr
     report = (out_dir / 'report.md').read_text()
     assert 'phi=3.142' in report and 'phi=4.712' in report and 'frequency=0.15' in report
@@ -142,7 +146,7 @@ def test_resume_after_sigint_repeats_only_the_interrupted_trial(tmp_path, pose_s
             time.sleep(0.05)
         time.sleep(3.0)  # ... and the middle of its cycle
         process.send_signal(signal.SIGINT)
-        status = process.wait(timeout=60)
+        status = process.wait(timeout=scaled(60))
     finally:
         if process.poll() is None:
             process.kill()
@@ -168,3 +172,54 @@ def test_resume_after_sigint_repeats_only_the_interrupted_trial(tmp_path, pose_s
     assert sum(1 for r in results if not r.excluded) == 3
     assert [r.excluded for r in results if r.excluded] == [
         'aborted: interrupted (SIGINT/SIGTERM)']
+
+
+def recorder_of(process):
+    """Return the pid of the bag_recorder process that ``process`` (a bringup) started."""
+    for entry in os.listdir('/proc'):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f'/proc/{entry}/cmdline', 'rb') as handle:
+                argv = handle.read().decode(errors='replace').split('\0')
+        except OSError:
+            continue
+        if '--recorder-child' in argv and str(process.pid) in argv:
+            return int(entry)
+    raise AssertionError(f'no recorder process of bringup {process.pid}')
+
+
+def test_sigint_with_a_stalled_recorder_still_leaves_the_bag_aborted(tmp_path):
+    """
+    What a loaded machine does to the recorder, made certain: it answers nothing for 14 s.
+
+    Ctrl-C in the middle of a trial: the session brings the gait to rest, then marks the bag
+    aborted and closes it through the recorder, however late it answers (it gave up after 5 s
+    and left the bag `running`); the shutdown after it is ordered (no InvalidHandle).
+    """
+    process = bringup(tmp_path, protocol_file(tmp_path, ['pi', '3*pi/2']))
+    out = Output(process)
+    try:
+        out.wait('recording to', 180)
+        out.wait('parameters set and read back', 30)
+        time.sleep(1.0)
+        recorder = recorder_of(process)
+        os.kill(recorder, signal.SIGSTOP)
+        try:
+            process.send_signal(signal.SIGINT)
+            time.sleep(14.0)
+        finally:
+            os.kill(recorder, signal.SIGCONT)
+        status = process.wait(timeout=scaled(90))
+    finally:
+        if process.poll() is None:
+            process.kill()
+    out.thread.join(timeout=5)
+    assert status == 130, out.text[-4000:]
+    assert 'Traceback' not in out.text and 'InvalidHandle' not in out.text, out.text[-4000:]
+    assert 'could not' not in out.text, out.text[-4000:]
+    assert 'the bag of trial 1 is closed and marked aborted' in out.text, out.text[-4000:]
+    bags = records(tmp_path / 'bags')
+    assert [(clean, r['status'], r['trial_index']) for _, clean, r in bags] == [
+        (True, 'aborted', '1')], out.text[-4000:]
+    assert 'interrupted' in bags[0][2]['abort_reason']
