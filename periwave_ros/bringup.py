@@ -57,12 +57,13 @@ from periwave_ros.dynamixel_bridge import BridgeStartupError, DynamixelBridgeNod
 from periwave_ros.gait_generator import DuplicateNodeError, GaitGeneratorNode
 from periwave_ros.qos import LATCHED
 from periwave_ros.ros_graph import unrecorded
-from periwave_ros.ros_main import ros_arguments, ServiceCalls, STARTUP_ERRORS, StopSignals
+from periwave_ros.ros_main import describe_ros_argument_error, init_ros, ROS_ARGUMENT_ERRORS
+from periwave_ros.ros_main import ros_arguments, RosArgumentError, ServiceCalls
+from periwave_ros.ros_main import STARTUP_ERRORS, StopSignals
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
@@ -285,7 +286,7 @@ def parse_args(argv):
     ramp_default = config.GAIT_TABLE.specs['ramp_time'].default  # the node's own default
     parser.add_argument('--ramp-time', type=float, default=ramp_default,
                         help=f'start/stop ramp [s] (default {ramp_default:g}, as the '
-                        'gait_generator; a wave that needs more is refused)')
+                        'gait_generator: the shortest ramp; a wave that needs more ramps longer)')
     parser.add_argument('--port', default=None,
                         help='serial port of a real U2D2 (default: a virtual servo bus)')
     parser.add_argument('--baud', type=int, default=1_000_000, help='bus baud rate')
@@ -323,7 +324,8 @@ def parse_args(argv):
     parser.add_argument('--protocol', metavar='FILE', default=None,
                         help='run a whole protocol (a file, or a shipped name such as smoke) '
                         'instead of one trial: one bag per trial under --bag-dir; the gait '
-                        'options above do not apply (the protocol sets them per trial)')
+                        'options above are refused beside it (the protocol sets them per '
+                        'trial)')
     parser.add_argument('--foxglove', metavar='PORT', type=_foxglove_port, nargs='?',
                         const=foxglove_live.DEFAULT_PORT, default=None,
                         help='serve the trial live to the Foxglove app over its WebSocket '
@@ -779,7 +781,7 @@ def align_gait_to_bridge(gait: Node, bridge: Node, lead_s: float = GAIT_LEAD_S,
 def run_trial(args, ros_args, stop: StopSignals, protocol=None) -> int:
     """Run one trial (or, with ``protocol``, its whole plan); return the exit status."""
     context = Context()
-    rclpy.init(args=ros_args, context=context, signal_handler_options=SignalHandlerOptions.NO)
+    init_ros(ros_args, context=context, signal_handler_options=SignalHandlerOptions.NO)
     bus = None
     nodes = []
     spinners = Spinners(context, events=args.layout == 'bridge_process')
@@ -1168,8 +1170,8 @@ def main(argv=None) -> int:
     full = ['bringup'] + argv
     try:
         own = remove_ros_args(full)[1:]
-    except _rclpy.RCLError as error:
-        print(f'[FATAL] --ros-args: {_rcl_text(error)}', file=sys.stderr)
+    except ROS_ARGUMENT_ERRORS as error:
+        print(f'[FATAL] {describe_ros_argument_error(error)}', file=sys.stderr)
         return 2
     args = parse_args(own)
     protocol = None
@@ -1214,14 +1216,11 @@ def main(argv=None) -> int:
         _STOP[0] = stop
         try:
             return run_trial(args, full if own != argv else None, stop, protocol)
+        except RosArgumentError as error:  # rcl refused them at init (e.g. a params file)
+            print(f'[FATAL] {error}', file=sys.stderr)
+            return 2
         finally:
             _STOP[0] = None
-
-
-def _rcl_text(error: Exception) -> str:
-    """Return rcl's message without the source locations it appends."""
-    text = str(error).split(', at /')[0]
-    return text.replace('Failed to parse ROS arguments: ', '')
 
 
 if __name__ == '__main__':

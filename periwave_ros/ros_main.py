@@ -38,6 +38,8 @@ from rclpy.signals import SignalHandlerOptions
 STARTUP_ERRORS = (ParamError, InvalidParameterValueException, InvalidParameterTypeException)
 # what rclpy raises from a callback or a wait once its context was shut down under it
 SHUTDOWN_ERRORS = (ExternalShutdownException, _rclpy.RCLError)
+# what rcl raises for --ros-args it refuses (rclpy.impl is private: named here, once)
+ROS_ARGUMENT_ERRORS = (_rclpy.RCLError, _rclpy.UnknownROSArgsError)
 
 #: Exit status of an executable whose ``--ros-args`` rcl refuses (as for any bad argument).
 EXIT_BAD_ROS_ARGS = 2
@@ -273,7 +275,7 @@ def init_ros(args=None, *, context=None, signal_handler_options=None) -> None:
         rclpy.logging.set_logger_level('rcl', LoggingSeverity.FATAL)
     try:
         rclpy.init(args=args, context=context, signal_handler_options=signal_handler_options)
-    except (_rclpy.RCLError, _rclpy.UnknownROSArgsError) as error:
+    except ROS_ARGUMENT_ERRORS as error:
         raise RosArgumentError(describe_ros_argument_error(error)) from None
     finally:
         if quiet:

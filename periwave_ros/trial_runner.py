@@ -37,7 +37,8 @@ from periwave_ros.core import protocol as proto
 from periwave_ros.core.bag import BagError, open_bag, TRIAL_METADATA_NAME
 from periwave_ros.qos import LATCHED
 from periwave_ros.ros_graph import unrecorded
-from periwave_ros.ros_main import ros_arguments, ServiceCalls, StopSignals
+from periwave_ros.ros_main import init_ros, ros_arguments, RosArgumentError, ServiceCalls
+from periwave_ros.ros_main import StopSignals
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.srv import GetParameters, SetParameters, SetParametersAtomically
 import rclpy
@@ -822,7 +823,11 @@ def main(argv: Optional[List[str]] = None) -> int:
             print(f'[ERROR] {error}', file=sys.stderr)
             return EXIT_SETUP
     context = Context()
-    rclpy.init(args=ros_args, context=context, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        init_ros(ros_args, context=context, signal_handler_options=SignalHandlerOptions.NO)
+    except RosArgumentError as error:
+        print(f'trial_runner: {error}', file=sys.stderr)
+        return EXIT_SETUP
     # SIGINT, SIGTERM and SIGHUP are recorded (the context stays valid); the session sees
     # them at its next wait, ramps the gait out and closes the bag through services
     with StopSignals() as stop:

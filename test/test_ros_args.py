@@ -40,6 +40,23 @@ def test_an_empty_parameter_value_is_one_line_and_status_2(executable):
     assert "'-p trial_id:='" in lines[0] and """-p trial_id:='""'""" in lines[0], lines
 
 
+@pytest.mark.parametrize('executable, before', [
+    ('trial_runner', ['smoke']),   # the plan is printed first: the refusal is the last line
+    ('bringup', ['--cycles', '1']),
+])
+def test_the_trial_executables_refuse_an_empty_value_in_one_line_too(executable, before,
+                                                                     tmp_path):
+    result = subprocess.run(
+        [sys.executable, '-m', f'periwave_ros.{executable}', *before,
+         '--ros-args', '-p', 'trial_id:='],
+        env=subprocess_env(), capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert 'Traceback' not in result.stderr, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, lines
+    assert 'bad --ros-args:' in lines[0] and """-p trial_id:='""'""" in lines[0], lines
+
+
 @pytest.mark.parametrize('args, said', [
     (['-p', 'rate'], "'-p rate'"),
     (['--params-file', '/nonexistent/p.yaml'], 'Error opening YAML file'),
