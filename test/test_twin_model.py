@@ -16,6 +16,10 @@ from periwave_ros.core.twin.sim import TwinSim
 import pytest
 
 ROBOT = RobotParams()
+#: the rigid, symmetric leg of the twin before issue 23 (its README table)
+LEGACY = {'leg_model': 'rigid', 'leg_upper_rake_deg': 0.0, 'leg_lower_rake_deg': 0.0,
+          'leg_lower_tilt_deg': 15.0, 'solver_cone': 'pyramidal'}
+RIGID = RobotParams(**LEGACY)
 GEOMETRIC = JointGeometry(cord_model='geometric')
 PAPER = JointGeometry()
 
@@ -23,14 +27,22 @@ PAPER = JointGeometry()
 def test_paper_dimensions():
     assert ROBOT.num_joints == 4
     assert ROBOT.body_length(0.015) == pytest.approx(0.75, abs=1e-12)
-    model = mujoco.MjModel.from_xml_string(build_mjcf(ROBOT, TerrainParams()))
+    model = mujoco.MjModel.from_xml_string(build_mjcf(RIGID, TerrainParams()))
     assert (model.nbody, model.ntendon, model.nu) == (6, 8, 8)
     case = model.geom('module3_case')
     assert case.size[0] == pytest.approx(0.0325) and 2 * case.size[1] == pytest.approx(0.0875)
     # a hinge and a slide per joint, in that order, plus the free joint of the head
+    hinge, slide = mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE
     types = [int(t) for t in model.jnt_type]
-    assert types == [mujoco.mjtJoint.mjJNT_FREE] + [mujoco.mjtJoint.mjJNT_HINGE,
-                                                    mujoco.mjtJoint.mjJNT_SLIDE] * 4
+    assert types == [mujoco.mjtJoint.mjJNT_FREE] + [hinge, slide] * 4
+    # the one-way legs add a body, a hinge and a hold actuator per leg (the cords stay 0..7)
+    model = mujoco.MjModel.from_xml_string(build_mjcf(ROBOT, TerrainParams()))
+    assert (model.nbody, model.ntendon, model.nu) == (16, 8, 18)
+    types = [int(t) for t in model.jnt_type]
+    assert types == [mujoco.mjtJoint.mjJNT_FREE, hinge, hinge] + [hinge, slide, hinge,
+                                                                   hinge] * 4
+    assert [model.actuator(i).name for i in range(8)] == [
+        f'joint{j}_{side}' for j in range(1, 5) for side in ('upper', 'lower')]
 
 
 def test_every_parameter_says_where_it_comes_from():
@@ -39,17 +51,72 @@ def test_every_parameter_says_where_it_comes_from():
             'paper', 'paper Eq. 3', 'e-Manual', 'assumed', 'derived'), name
 
 
-def test_lower_leg_segment_is_tilted_15_deg_from_the_upper():
-    root, knee, tip = ROBOT.leg_points(1.0)
+@pytest.mark.parametrize('robot', [ROBOT, RIGID], ids=['one_way', 'rigid'])
+def test_lower_leg_segment_is_tilted_15_deg_from_the_upper(robot):
+    root, knee, tip = robot.leg_points(1.0)
     upper, lower = knee - root, tip - knee
     angle = math.degrees(math.acos(upper @ lower / np.linalg.norm(upper) / np.linalg.norm(lower)))
     assert angle == pytest.approx(15.0, abs=1e-9)
+
+
+def test_the_legs_rake_backward_and_the_rigid_leg_does_not():
+    root, knee, tip = ROBOT.leg_points(1.0)
+    # toward the tail (-x): 30 deg the upper segment, 30 + 15 deg the lower one
+    assert (knee - root)[0] == pytest.approx(-ROBOT.leg_upper_length * math.sin(math.radians(30)))
+    assert (tip - knee)[0] == pytest.approx(-ROBOT.leg_lower_length * math.sin(math.radians(45)))
+    root, knee, tip = RIGID.leg_points(-1.0)
+    assert root[0] == knee[0] == tip[0] and tip[1] < knee[1] < root[1]  # outward only
+
+
+def _drag_a_leg(robot, force_x, steps=1500):
+    """Hold module 1 still (weightless), pull its left tip along x; return the fold [rad]."""
+    sim = TwinSim(robot, TerrainParams())
+    model, data = sim.model, sim.data
+    model.opt.gravity[:] = 0.0
+    sim.reset(0.015, drop=0.2)  # in the air: only the force acts on the leg
+    head = np.array(data.qpos[0:7])
+    body, tip = model.body('module1_left_leg').id, model.geom('module1_left_tip').id
+    for _ in range(steps):
+        data.qpos[0:7], data.qvel[0:6] = head, 0.0
+        data.qfrc_applied[:] = 0.0
+        mujoco.mj_applyFT(model, data, np.array([force_x, 0.0, 0.0]), np.zeros(3),
+                          np.array(data.geom_xpos[tip]), body, data.qfrc_applied)
+        mujoco.mj_step(model, data)
+    return float(sim.leg_folds()[0, 0])
+
+
+def test_a_one_way_leg_yields_forward_at_its_preload_and_holds_backward():
+    # forward drag: the ground pulls the tip backward (-x) as the body moves forward
+    root, _, tip = ROBOT.leg_points(1.0)
+    yield_force = ROBOT.leg_fold_preload / (root[2] - tip[2])  # moment arm: the tip's depth
+    below, above = _drag_a_leg(ROBOT, -0.8 * yield_force), _drag_a_leg(ROBOT, -1.25 * yield_force)
+    assert -0.01 < below <= 0.0   # below the preload the leg stays on its stop ...
+    assert above > 0.05           # ... above it folds backward (0.07 rad: 0.1 at a fixed arm)
+    # backward drag presses the leg on its stop: it holds, 5 times the yield force deflects it
+    # by the stop's stiffness only, (preload + moment) / leg_hold_stiffness
+    held = _drag_a_leg(ROBOT, 5.0 * yield_force)
+    expected = -(ROBOT.leg_fold_preload + 5.0 * ROBOT.leg_fold_preload) / ROBOT.leg_hold_stiffness
+    assert held == pytest.approx(expected, rel=0.1)
+    assert abs(held) < 0.06
+
+
+def test_rigid_legs_have_no_hinge_and_refuse_hinge_settings():
+    assert TwinSim(RIGID, TerrainParams()).leg_folds().size == 0
+    with pytest.raises(ModelError) as info:
+        RobotParams(**dict(LEGACY, leg_fold_preload=0.08))
+    assert 'leg_fold_preload = 0.08' in str(info.value) and 'rigid' in str(info.value)
 
 
 @pytest.mark.parametrize('changes,name', [
     ({'module_mass': 0.0}, 'module_mass'), ({'geometry_l_c': 0.04}, 'geometry_l_c'),
     ({'timestep': 0.01}, 'timestep'), ({'slide_range': (0.0, 0.06)}, 'slide_range'),
     ({'slide_stiffness': -1.0}, 'slide_stiffness'),
+    ({'leg_model': 'hairy'}, 'leg_model'), ({'leg_upper_rake_deg': 70.0}, 'leg_upper_rake_deg'),
+    ({'leg_fold_stiffness': 0.0}, 'leg_fold_stiffness'),
+    ({'leg_fold_preload': -0.01}, 'leg_fold_preload'),
+    ({'solver_cone': 'round'}, 'solver_cone'), ({'solver_impratio': 0.5}, 'solver_impratio'),
+    ({'solver_noslip_iterations': 2.5}, 'solver_noslip_iterations'),
+    ({'contact_timeconst': 0.001}, 'contact_timeconst'),
 ])
 def test_bad_robot_parameters_are_refused_by_name(changes, name):
     with pytest.raises(ModelError) as info:
@@ -105,8 +172,9 @@ def test_held_pose_through_the_cords_reaches_the_geometric_pose():
     assert got_length == pytest.approx(length, abs=2 * stretch)
 
 
-def test_a_slack_cord_pulls_nothing():
-    sim = TwinSim(ROBOT, TerrainParams())
+@pytest.mark.parametrize('robot', [ROBOT, RIGID], ids=['one_way', 'rigid'])
+def test_a_slack_cord_pulls_nothing(robot):
+    sim = TwinSim(robot, TerrainParams())
     sim.model.opt.gravity[:] = 0.0
     sim.reset(0.015)
     sim.step(500)
@@ -132,7 +200,7 @@ def test_a_cord_never_pushes(slack):
     for _ in range(300):
         sim.step(2)
         tension = sim.tensions()
-        slack_cords = sim.tendon_lengths() < sim.data.ctrl
+        slack_cords = sim.tendon_lengths() < sim.data.ctrl[sim._actuator_ids]
         assert np.all(tension >= 0.0)
         assert np.all(tension[slack_cords] == 0.0)
         slack_seen += int(slack_cords.sum())

@@ -40,6 +40,16 @@ SIDES = ('head', 'tail')
 CORD_SIDES = ('upper', 'lower')
 
 
+LEG_MODELS = ('one_way', 'rigid')
+TIP_MASS = 0.0005  # [kg] the hot-glue bead
+HOLD_FORCE_MAX = 10.0       # [N m] the hold stop's moment is never limited in practice
+FOLD_BACK_LIMIT_DEG = 30.0  # a hard limit far behind the stop (never reached in practice)
+CONES = ('pyramidal', 'elliptic')
+#: the one-way leg's hinge: fixed at their defaults when leg_model = 'rigid'
+HINGE_PARAMS = ('leg_fold_preload', 'leg_fold_stiffness', 'leg_hold_stiffness',
+                'leg_fold_range_deg', 'leg_hinge_damping', 'leg_hinge_armature')
+
+
 class ModelError(ValueError):
     """Parameters that describe no robot or terrain; the message names the value."""
 
@@ -66,8 +76,33 @@ class RobotParams:
     leg_mass: float = _spec(0.005, 'assumed: small PLA leg', 'kg')
     leg_upper_length: float = _spec(0.035, 'assumed (paper gives no leg length)', 'm')
     leg_lower_length: float = _spec(0.030, 'assumed (paper gives no leg length)', 'm')
-    leg_lower_tilt_deg: float = _spec(15.0, 'paper: lower segment tilted 15 deg from the '
-                                      'upper one (here outward, for stability)', 'deg')
+    leg_model: str = _spec('one_way', "paper: static PLA legs, hot-glue tips 'to increase "
+                           "the thrust resulting from their passive motion'; one_way: a "
+                           'passive hinge at the root that folds backward under forward drag '
+                           'and holds against backward drag; rigid: the leg fixed to the case '
+                           '(the twin before issue 23)')
+    leg_lower_tilt_deg: float = _spec(0.0, 'assumed: lower segment outward from the upper one '
+                                      "(the rigid leg of before put the paper's 15 deg here: "
+                                      'leg_lower_tilt_deg 15, both rakes 0)', 'deg')
+    leg_lower_rake_deg: float = _spec(15.0, 'paper: lower segment tilted 15 deg from the upper '
+                                      'one (here backward, toward the tail)', 'deg')
+    leg_upper_rake_deg: float = _spec(30.0, 'assumed: upper segment raked backward (toward '
+                                      'the tail) from vertical; the paper shows no number',
+                                      'deg')
+    leg_fold_preload: float = _spec(0.04, 'assumed: moment [N m] at which forward drag starts '
+                                    'to fold the leg (hinge spring preloaded against its '
+                                    'stop); the sign of the speed flips between 0.04 and 0.08: '
+                                    'fit it', 'N m')
+    leg_fold_stiffness: float = _spec(0.1, 'assumed: hinge spring once the leg folds '
+                                      '(forward drag)', 'N m/rad')
+    leg_hold_stiffness: float = _spec(5.0, 'assumed: the stop that holds the leg against '
+                                      'backward drag', 'N m/rad')
+    leg_fold_range_deg: float = _spec(60.0, 'assumed: how far the leg can fold backward',
+                                      'deg')
+    leg_hinge_damping: float = _spec(5e-4, 'assumed: hinge damping', 'N m s/rad')
+    leg_hinge_armature: float = _spec(2e-5, 'assumed: added hinge inertia that keeps the '
+                                      'stiff stop stable at a 1 ms step (the leg itself has '
+                                      '~1e-5)', 'kg m^2')
     leg_upper_splay_deg: float = _spec(20.0, 'assumed: upper segment outward from vertical',
                                        'deg')
     leg_root_angle_deg: float = _spec(60.0, 'assumed: where the leg leaves the case, from '
@@ -92,8 +127,18 @@ class RobotParams:
     stall_torque: float = _spec(1.4, 'e-Manual: 2XL430-W250 1.4 N m at 11.1 V', 'N m')
     no_load_speed: float = _spec(57.0 * 2 * math.pi / 60, 'e-Manual: 57 rpm at 11.1 V',
                                  'rad/s')
-    timestep: float = _spec(0.001, 'assumed: 1 ms (stiffest cord mode ~ 130 Hz, 8 steps a '
-                            'period)', 's')
+    timestep: float = _spec(0.001, 'derived: convergence study (docs/twin.md); 1 ms: '
+                            'stiffest cord mode ~ 130 Hz, 8 steps a period', 's')
+    solver_cone: str = _spec('elliptic', 'derived: convergence study (docs/twin.md); MuJoCo '
+                             'friction cone, pyramidal or elliptic')
+    solver_impratio: float = _spec(1.0, 'derived: convergence study (docs/twin.md); MuJoCo '
+                                   'impratio (frictional over normal impedance)')
+    solver_noslip_iterations: int = _spec(0, 'derived: convergence study (docs/twin.md); '
+                                          'MuJoCo noslip_iterations (0: off)')
+    contact_timeconst: float = _spec(0.02, 'derived: convergence study (docs/twin.md); '
+                                     "contact solref time constant (MuJoCo's default)", 's')
+    contact_dampratio: float = _spec(1.0, 'derived: convergence study (docs/twin.md); '
+                                     "contact solref damping ratio (MuJoCo's default)")
 
     def __post_init__(self):
         positive = ('module_diameter', 'module_length', 'legged_section_length',
@@ -122,6 +167,56 @@ class RobotParams:
         if self.timestep > 0.005:
             raise ModelError(f'timestep = {self.timestep} s: above 5 ms the stiff cords '
                              'are unstable')
+        self._check_legs()
+        self._check_solver()
+
+    def _check_legs(self):
+        if self.leg_model not in LEG_MODELS:
+            raise ModelError(f'leg_model = {self.leg_model!r}: must be one of '
+                             + ', '.join(LEG_MODELS))
+        for name in ('leg_lower_tilt_deg', 'leg_lower_rake_deg', 'leg_upper_rake_deg'):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and -60.0 <= value <= 60.0):
+                raise ModelError(f'{name} = {value!r}: must lie in [-60, 60] deg')
+        if not abs(self.leg_upper_rake_deg + self.leg_lower_rake_deg) <= 75.0:
+            raise ModelError(f'leg_upper_rake_deg + leg_lower_rake_deg = '
+                             f'{self.leg_upper_rake_deg + self.leg_lower_rake_deg!r}: the '
+                             'lower segment must point down (|sum| <= 75 deg)')
+        for name in ('leg_fold_stiffness', 'leg_hold_stiffness'):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ModelError(f'{name} = {value!r}: must be positive and finite')
+        for name in ('leg_fold_preload', 'leg_hinge_damping', 'leg_hinge_armature'):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ModelError(f'{name} = {value!r}: must be >= 0 and finite')
+        if not 0.0 < self.leg_fold_range_deg <= 90.0:
+            raise ModelError(f'leg_fold_range_deg = {self.leg_fold_range_deg!r}: must lie in '
+                             '(0, 90] deg')
+        if self.leg_model == 'rigid':
+            defaults = {f.name: f.default for f in fields(self)}
+            for name in HINGE_PARAMS:
+                if getattr(self, name) != defaults[name]:
+                    raise ModelError(f'{name} = {getattr(self, name)!r} has no effect with '
+                                     "leg_model = 'rigid' (a rigid leg has no hinge)")
+
+    def _check_solver(self):
+        if self.solver_cone not in CONES:
+            raise ModelError(f'solver_cone = {self.solver_cone!r}: must be one of '
+                             + ', '.join(CONES))
+        if not (math.isfinite(self.solver_impratio) and self.solver_impratio >= 1.0):
+            raise ModelError(f'solver_impratio = {self.solver_impratio!r}: must be >= 1')
+        noslip = self.solver_noslip_iterations
+        if isinstance(noslip, bool) or int(noslip) != noslip or not 0 <= noslip <= 1000:
+            raise ModelError(f'solver_noslip_iterations = {noslip!r}: must be an integer in '
+                             '[0, 1000]')
+        if not (math.isfinite(self.contact_timeconst)
+                and self.contact_timeconst >= 2 * self.timestep):
+            raise ModelError(f'contact_timeconst = {self.contact_timeconst!r} s: must be >= 2 '
+                             f'x timestep ({2 * self.timestep} s; MuJoCo would clamp it)')
+        if not (math.isfinite(self.contact_dampratio) and self.contact_dampratio > 0):
+            raise ModelError(f'contact_dampratio = {self.contact_dampratio!r}: must be '
+                             'positive and finite')
 
     @property
     def num_joints(self) -> int:
@@ -139,7 +234,13 @@ class RobotParams:
                 + self.num_joints * (self.geometry_d + joint_length))
 
     def leg_points(self, side: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(root, knee, tip centre) of a leg in its module's frame; side +1 left, -1 right."""
+        """
+        (root, knee, tip centre) of a leg in its module's frame; side +1 left, -1 right.
+
+        A segment leaves outward by its outward angle and toward the tail by its rake (both
+        from vertical); the lower segment's angles add to the upper one's. At rest (hinge at
+        its stop) for ``leg_model = 'one_way'``.
+        """
         radius = self.module_diameter / 2
         root_angle = math.radians(self.leg_root_angle_deg)
         x = -self.module_length - self.legged_section_length / 2
@@ -147,10 +248,10 @@ class RobotParams:
                          -radius * math.cos(root_angle)])
         upper = math.radians(self.leg_upper_splay_deg)
         lower = upper + math.radians(self.leg_lower_tilt_deg)
-        knee = root + self.leg_upper_length * np.array([0.0, side * math.sin(upper),
-                                                        -math.cos(upper)])
-        tip = knee + self.leg_lower_length * np.array([0.0, side * math.sin(lower),
-                                                       -math.cos(lower)])
+        rake_upper = math.radians(self.leg_upper_rake_deg)
+        rake_lower = rake_upper + math.radians(self.leg_lower_rake_deg)
+        knee = root + self.leg_upper_length * _segment(side, upper, rake_upper)
+        tip = knee + self.leg_lower_length * _segment(side, lower, rake_lower)
         return root, knee, tip
 
     @property
@@ -248,6 +349,14 @@ def mean_neighbour_difference(heights: np.ndarray) -> float:
     return float(diffs.mean()) if diffs.size else 0.0
 
 
+def _segment(side: float, outward: float, rake: float) -> np.ndarray:
+    """Return the unit vector of a leg segment: down, ``outward`` and ``rake`` [rad] from it."""
+    if rake == 0.0:  # exactly the rigid leg of before (no rounding in x)
+        return np.array([0.0, side * math.sin(outward), -math.cos(outward)])
+    return np.array([-math.sin(rake), side * math.cos(rake) * math.sin(outward),
+                     -math.cos(rake) * math.cos(outward)])
+
+
 def _vec(values) -> str:
     return ' '.join(f'{float(v):.9g}' for v in values)
 
@@ -266,13 +375,16 @@ def build_mjcf(robot: RobotParams, terrain: TerrainParams) -> str:
     """Return the MJCF text of the robot on the terrain."""
     root = ET.Element('mujoco', model='periwave_twin')
     ET.SubElement(root, 'compiler', angle='radian', autolimits='true')
-    ET.SubElement(root, 'option', timestep=f'{robot.timestep:.9g}', integrator='implicitfast')
+    ET.SubElement(root, 'option', timestep=f'{robot.timestep:.9g}', integrator='implicitfast',
+                  cone=robot.solver_cone, impratio=f'{robot.solver_impratio:.9g}',
+                  noslip_iterations=str(int(robot.solver_noslip_iterations)))
     visual = ET.SubElement(root, 'visual')
     ET.SubElement(visual, 'global', offwidth='1280', offheight='720')
     default = ET.SubElement(root, 'default')
     # robot geoms (contype 2) touch the ground (conaffinity 2) but never each other
     ET.SubElement(default, 'geom', contype='2', conaffinity='1', condim='3',
-                  friction=f'{robot.body_friction:.9g} 0.005 0.0001')
+                  friction=f'{robot.body_friction:.9g} 0.005 0.0001',
+                  solref=_vec((robot.contact_timeconst, robot.contact_dampratio)))
     world = ET.SubElement(root, 'worldbody')
     ET.SubElement(world, 'light', pos='0 0 2', dir='0 0 -1', directional='true')
     _add_terrain(world, terrain, robot)
@@ -291,6 +403,16 @@ def build_mjcf(robot: RobotParams, terrain: TerrainParams) -> str:
             ET.SubElement(actuator, 'position', name=name, tendon=name,
                           kp=f'{robot.cord_stiffness:.9g}',
                           forcerange=f'{-force_max:.9g} 0')
+    if robot.leg_model == 'one_way':
+        # the stop that holds a leg against backward drag: a pure stiffness that only pushes
+        # the leg back (forward) while it is behind its stop (fold < 0); zero once it folds
+        for index in range(1, robot.num_modules + 1):
+            for side_name in ('left', 'right'):
+                prefix = f'{module_name(index)}_{side_name}'
+                ET.SubElement(actuator, 'general', name=f'{prefix}_hold', joint=f'{prefix}_fold',
+                              gainprm='0', biastype='affine',
+                              biasprm=f'0 {-robot.leg_hold_stiffness:.9g} 0',
+                              forcerange=f'0 {HOLD_FORCE_MAX:.9g}')
     return ET.tostring(root, encoding='unicode')
 
 
@@ -367,19 +489,49 @@ def _add_robot(world: ET.Element, robot: RobotParams) -> None:
         for side_name, side in (('left', 1.0), ('right', -1.0)):
             leg_root, knee, tip = robot.leg_points(side)
             prefix = f'{module_name(index)}_{side_name}'
-            ET.SubElement(body, 'geom', name=f'{prefix}_upper', type='capsule',
-                          fromto=_vec(np.concatenate([leg_root, knee])),
-                          size=f'{robot.leg_radius:.9g}', mass=f'{robot.leg_mass / 2:.9g}',
-                          rgba='0.3 0.3 0.35 1')
-            ET.SubElement(body, 'geom', name=f'{prefix}_lower', type='capsule',
-                          fromto=_vec(np.concatenate([knee, tip])),
-                          size=f'{robot.leg_radius:.9g}', mass=f'{robot.leg_mass / 2:.9g}',
-                          rgba='0.3 0.3 0.35 1')
-            ET.SubElement(body, 'geom', name=f'{prefix}_tip', type='sphere', pos=_vec(tip),
-                          size=f'{robot.tip_radius:.9g}', mass='0.0005',
-                          friction=f'{robot.tip_friction:.9g} 0.005 0.0001',
-                          rgba='0.95 0.8 0.2 1')
+            leg = body
+            if robot.leg_model == 'one_way':
+                leg = _leg_hinge(body, robot, prefix, leg_root, knee, tip)
+                leg_root, knee, tip = leg_root - leg_root, knee - leg_root, tip - leg_root
+            _add_leg_geoms(leg, robot, prefix, leg_root, knee, tip)
         parent = body
+
+
+def _leg_hinge(body: ET.Element, robot: RobotParams, prefix: str, leg_root, knee, tip):
+    """
+    Add the one-way leg's body and hinge at the leg root; return the body.
+
+    The hinge turns about the module's y axis; positive folds the tip backward (toward the
+    tail). Its spring (``leg_fold_stiffness``, reference ``-preload / stiffness``) presses
+    the leg with ``leg_fold_preload`` against its stop at 0: forward drag folds the leg once
+    its moment exceeds the preload. The stop is the ``*_hold`` actuator (see build_mjcf): a
+    stiffness ``leg_hold_stiffness`` that only pushes while the leg is behind it, so
+    backward drag presses the leg on it and it holds.
+    """
+    leg = ET.SubElement(body, 'body', name=f'{prefix}_leg', pos=_vec(leg_root))
+    ET.SubElement(leg, 'joint', name=f'{prefix}_fold', type='hinge', axis='0 1 0',
+                  range=_vec((-math.radians(FOLD_BACK_LIMIT_DEG),
+                              math.radians(robot.leg_fold_range_deg))),
+                  stiffness=f'{robot.leg_fold_stiffness:.9g}',
+                  springref=f'{-robot.leg_fold_preload / robot.leg_fold_stiffness:.9g}',
+                  damping=f'{robot.leg_hinge_damping:.9g}',
+                  armature=f'{robot.leg_hinge_armature:.9g}')
+    return leg
+
+
+def _add_leg_geoms(leg: ET.Element, robot: RobotParams, prefix: str, leg_root, knee, tip):
+    ET.SubElement(leg, 'geom', name=f'{prefix}_upper', type='capsule',
+                  fromto=_vec(np.concatenate([leg_root, knee])),
+                  size=f'{robot.leg_radius:.9g}', mass=f'{robot.leg_mass / 2:.9g}',
+                  rgba='0.3 0.3 0.35 1')
+    ET.SubElement(leg, 'geom', name=f'{prefix}_lower', type='capsule',
+                  fromto=_vec(np.concatenate([knee, tip])),
+                  size=f'{robot.leg_radius:.9g}', mass=f'{robot.leg_mass / 2:.9g}',
+                  rgba='0.3 0.3 0.35 1')
+    ET.SubElement(leg, 'geom', name=f'{prefix}_tip', type='sphere', pos=_vec(tip),
+                  size=f'{robot.tip_radius:.9g}', mass=f'{TIP_MASS:.9g}',
+                  friction=f'{robot.tip_friction:.9g} 0.005 0.0001',
+                  rgba='0.95 0.8 0.2 1')
 
 
 def describe_terrain(terrain: TerrainParams) -> Dict[str, object]:

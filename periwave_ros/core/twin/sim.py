@@ -48,6 +48,11 @@ class TwinSim:
         self._tip_ids = np.array([[self.model.geom(f'{module_name(i)}_{side}_tip').id
                                    for side in ('left', 'right')]
                                   for i in range(1, robot.num_modules + 1)])
+        # the one-way legs' hinges (none for leg_model = 'rigid'), modules x (left, right)
+        self._fold_adr = np.array([[self.model.joint(f'{module_name(i)}_{side}_fold').qposadr[0]
+                                    for side in ('left', 'right')]
+                                   for i in range(1, robot.num_modules + 1)]
+                                  if robot.leg_model == 'one_way' else [], dtype=int)
 
     # -- set-up ----------------------------------------------------------------------------
     def reset(self, joint_length: float, *, drop: float = 0.002,
@@ -102,6 +107,10 @@ class TwinSim:
     def body_pose(self):
         """Return the body pose: (mean of the module centres [m], head quaternion)."""
         return self.module_centres().mean(axis=0), np.array(self.data.xquat[self._module_ids[0]])
+
+    def leg_folds(self) -> np.ndarray:
+        """Return the one-way legs' hinge angles (modules x 2) [rad]; empty for rigid legs."""
+        return np.array(self.data.qpos[self._fold_adr])
 
     def tip_positions(self) -> np.ndarray:
         """Return the leg tip centres (modules x 2 x 3) [m]."""
