@@ -6,8 +6,10 @@ Figures:
 * real-time factor (simulated s per wall s, and per CPU s of the process: the figure a
   core of its own would give, whatever the load) of one default run (one cycle of the paper's
   39.5 s wave on flat ground, the whole loop: gait, cords, servo model, physics), in this
-  process, on one core; goal >= 30x on flat ground. Also the physics alone (mj_step only),
-  and step and rugose ground;
+  process, on one core, beside MuJoCo's physics alone (mj_step only, the robot standing) in
+  the same run, as a ratio (goal >= 0.9 on flat ground): the precomputed path with its plan
+  kept from a previous run of the gait (a fit), with the plan made in the run (cold), and
+  the coupled loop of before. Also step and rugose ground;
 * sweep throughput with a 2-process pool (runs/h and simulated s per wall s) on an
   8-setting phi sweep;
 * with ``--in-loop SECONDS``: the twin in the loop. ``bringup --world flat`` walks the whole
@@ -16,7 +18,8 @@ Figures:
   twin's real-time factor over the trial (goal >= 0.99) and the bridge's cycle statistics of
   both runs side by side (goal: within 20 % of the bare bus).
 
-Run: ``PYTHONPATH=. python benchmarks/bench_twin.py [--repeats 3] [--in-loop 60]``. Print
+Run: ``PYTHONPATH=. python benchmarks/bench_twin.py [--repeats 3] [--worlds flat]
+[--no-sweep] [--in-loop 60]``. Print
 the load average with the figures: on a shared machine they fall with the load.
 """
 
@@ -35,11 +38,18 @@ BRIDGE_LINE = re.compile(r'bridge cycles: (\d+), missed (\d+); cycle time median
 TWIN_LINE = re.compile(r'twin: real-time factor ([.0-9]+) over ([.0-9]+) s')
 
 
-def one_run(setting):
-    """Return (wall-clock, CPU-time) real-time factors of one run, the whole loop."""
-    from periwave_ros.core.twin.offline import run_setting
+def one_run(setting, fast=True, cold=True):
+    """Return (wall-clock, CPU-time) real-time factors of one run, the whole loop.
+
+    ``fast``: the precomputed gait (the default path); ``cold``: its plan computed in this run
+    (the first run of a gait in a process), else kept from the previous run of the same gait
+    (every later evaluation of that gait in a fit).
+    """
+    from periwave_ros.core.twin import offline
+    if cold:
+        offline._PLANS.clear()
     cpu = time.process_time()
-    result = run_setting(setting)
+    result = offline.run_setting(setting, fast=fast)
     cpu = time.process_time() - cpu
     return result['real_time_factor'], result['sim_time_s'] / cpu
 
@@ -115,21 +125,39 @@ def main() -> None:
     parser.add_argument('--repeats', type=int, default=3)
     parser.add_argument('--in-loop', type=float, default=0.0, metavar='SECONDS',
                         help='only the in-the-loop figures, a trial of about SECONDS')
+    parser.add_argument('--worlds', default='flat,step,rugose')
+    parser.add_argument('--no-sweep', action='store_true', help='skip the 2-worker sweep')
     args = parser.parse_args()
     print(f'load average before: {os.getloadavg()}')
     if args.in_loop > 0.0:
         in_loop(args.in_loop)
         print(f'load average after: {os.getloadavg()}')
         return
-    for world in ('flat', 'step', 'rugose'):
-        runs = [one_run({'world': world}) for _ in range(args.repeats)]
-        loop = [r[0] for r in runs]
-        cpu = [r[1] for r in runs]
-        physics = [physics_only(world) for _ in range(args.repeats)]
-        print(f'{world:6s}: whole loop {statistics.median(loop):6.1f}x real time '
-              f'(runs: {", ".join(f"{x:.1f}" for x in loop)}), '
-              f'{statistics.median(cpu):6.1f}x per CPU second of this process; physics alone '
-              f'{statistics.median(physics):6.1f}x')
+    for world in args.worlds.split(','):
+        physics, cold, warm, coupled = [], [], [], []
+        one_run({'world': world})  # load the modules once
+        for _ in range(args.repeats):  # interleaved: the load moves all four alike
+            physics.append(physics_only(world))
+            cold.append(one_run({'world': world}))
+            warm.append(one_run({'world': world}, cold=False))
+            coupled.append(one_run({'world': world}, fast=False))
+        alone = statistics.median(physics)
+
+        def line(name, runs):
+            wall = statistics.median(r[0] for r in runs)
+            cpu = statistics.median(r[1] for r in runs)
+            ratios = ', '.join(f'{r[0] / p:.2f}' for r, p in zip(runs, physics))
+            return (f'  {name:<34}: {wall:6.1f}x real time ({cpu:6.1f}x per CPU s), '
+                    f'{wall / alone:.2f} x physics alone (per repeat: {ratios})')
+
+        print(f'{world}: physics alone (mj_step, standing) {alone:6.1f}x real time '
+              f'(runs: {", ".join(f"{x:.1f}" for x in physics)})')
+        print(line('whole loop, precomputed, warm plan', warm))
+        print(line('whole loop, precomputed, cold plan', cold))
+        print(line('whole loop, coupled (before)', coupled))
+    if args.no_sweep:
+        print(f'load average after: {os.getloadavg()}')
+        return
     sweeps = [sweep_throughput(2) for _ in range(args.repeats)]
     rate = statistics.median(s[0] for s in sweeps)
     simulated = statistics.median(s[1] for s in sweeps)

@@ -1,19 +1,65 @@
 """
-The gait on the twin, offline (no ROS): direction of travel, pitch-only, reproducibility.
+The gait on the twin, offline (no ROS): conventions, direction of travel, the fast path.
+
+Also pitch-only and reproducibility.
 
 These run the package's own gait, kinematics and servo model against MuJoCo; each run is a
 full cycle of the paper's 39.5 s wave (a few seconds of wall time).
 """
 
+import math
+
+import mujoco
+import numpy as np
+from periwave_ros.core import config, gait
+from periwave_ros.core.twin.model import RobotParams, TerrainParams
 from periwave_ros.core.twin.offline import run_setting, SettingError
+from periwave_ros.core.twin.sim import TwinSim
 import pytest
 
 TIMING = ('wall_time_s', 'real_time_factor')
 
 
+#: the rigid, symmetric leg of the twin before issue 23
+LEGACY = {'leg_model': 'rigid', 'leg_upper_rake_deg': 0.0, 'leg_lower_rake_deg': 0.0,
+          'leg_lower_tilt_deg': 15.0, 'solver_cone': 'pyramidal'}
+
+
+class JointWatch:
+    """Per gait tick: commanded pitch and length, and each joint's hinge height [m]."""
+
+    def __init__(self):
+        self.alpha, self.length, self.height = [], [], []
+
+    def __call__(self, sim, alpha, length):
+        if not hasattr(self, 'ids'):
+            self.ids = [sim.model.joint(f'joint{j}_pitch').id
+                        for j in range(1, sim.robot.num_joints + 1)]
+        self.alpha.append(np.array(alpha))
+        self.length.append(np.array(length))
+        self.height.append(np.array([sim.data.xanchor[j][2] for j in self.ids]))
+
+    def extending_while_lifted_and_straight(self, a_vert: float) -> float:
+        """Share of (tick, joint) samples, straight and lifted, whose joint lengthens."""
+        alpha, length = np.array(self.alpha), np.array(self.length)
+        height = np.array(self.height)
+        lengthening = np.gradient(length, axis=0) > 0.0
+        straight = np.abs(alpha) < 0.3 * a_vert               # within 30 % of the amplitude
+        lifted = height - np.median(height, axis=1, keepdims=True) > 0.005  # 5 mm above
+        chosen = straight & lifted
+        assert chosen.sum() > 300
+        return float(np.mean(lengthening[chosen]))
+
+
 @pytest.fixture(scope='module')
-def default_run():
-    return run_setting({})
+def default_watch():
+    watch = JointWatch()
+    return run_setting({}, observe=watch), watch
+
+
+@pytest.fixture(scope='module')
+def default_run(default_watch):
+    return default_watch[0]
 
 
 @pytest.fixture(scope='module')
@@ -29,15 +75,58 @@ def test_default_gait_walks_and_reports_its_models(default_run):
     assert abs(default_run['lateral_m']) < 0.01  # a symmetric robot walks straight
 
 
-def test_the_wave_direction_sets_the_direction_of_travel(default_run, reverse_run):
-    # With joint 1 at the head (core.gait), Eq. 1 travels from head to tail. On the twin the
-    # troughs stick to the ground, so the body travels with the wave: toward its tail
-    # (negative BL/cyc along the head's heading). The reverse wave k = -1 travels to the
-    # head and so does the body. See README, "Digital twin".
-    assert default_run['bl_per_cycle'] < -0.02
-    assert reverse_run['bl_per_cycle'] > 0.02
-    assert abs(default_run['bl_per_cycle'] + reverse_run['bl_per_cycle']) < 0.5 * abs(
-        default_run['bl_per_cycle'])
+def test_joint_1_is_the_head_and_k_plus_1_runs_the_wave_head_to_tail():
+    # Conventions (README "Digital twin", Conventions): joint i + 1 counted from the head,
+    # Eq. 1 alpha = A sin(2 pi k i / N - theta). With k = +1 the crest (alpha = +A) moves to
+    # higher joint numbers as the phase grows: toward the tail.
+    params = config.wave_params(config.GAIT_TABLE.defaults())
+    assert params.k == 1.0
+    crests = [int(np.argmax(gait.evaluate(params, theta).alpha))
+              for theta in np.linspace(0.0, 2 * math.pi, 4, endpoint=False)]
+    assert crests == [1, 2, 3, 0]
+
+
+def test_positive_pitch_shortens_the_upper_cord_and_turns_the_tail_side_up():
+    # Eq. 3: -2 (D - l) L_c sin(alpha) in the upper cord. On the twin, whose cords are the
+    # straight ones, the upper cord is the shorter one, and the modules behind joint 2 turn
+    # up (the body is concave up there: with both ends on the ground, joint 2 is a trough)
+    sim = TwinSim(RobotParams(), TerrainParams())
+    sim.reset(0.015)
+    sim.data.qpos[sim._pitch_adr[1]] = math.radians(30.0)
+    mujoco.mj_forward(sim.model, sim.data)
+    upper, lower = sim.tendon_lengths()[2:4]
+    assert upper < lower
+    hinge = [sim.data.xanchor[sim.model.joint(f'joint{j}_pitch').id][2] for j in (1, 2, 3)]
+    assert hinge[0] == pytest.approx(hinge[1], abs=1e-12) and hinge[2] > hinge[1] + 0.005
+
+
+def test_fig4_the_best_phase_extends_a_lifted_straight_joint_the_worst_contracts_it(
+        default_watch):
+    # Paper, Fig. 4: "Beneficial synchronization happens when joint extends while being
+    # lifted and straight" (phi = 3 pi / 2), "detrimental ... contracts while being lifted
+    # and straight" (phi = pi). On the twin (one-way legs, k = +1): a joint within 30 % of
+    # A_vert of straight and 5 mm above the median joint lengthens in 80 % of those samples
+    # at 3 pi / 2 and in 42 % at pi. Under the other pitch sign or joint numbering the
+    # lifted straight joints would be the others (the lowered straight ones: 20 % / 58 %).
+    best = default_watch[1].extending_while_lifted_and_straight(math.radians(35.0))
+    watch = JointWatch()
+    run_setting({'phi': math.pi}, observe=watch)
+    worst = watch.extending_while_lifted_and_straight(math.radians(35.0))
+    assert best > 0.6 and worst < 0.5 and best - worst > 0.2
+
+
+def test_k_plus_1_walks_head_first_on_one_way_legs_and_tailward_on_rigid_ones(
+        default_run, reverse_run):
+    # The one-way legs grip against backward drag: the body travels toward the head (+x,
+    # positive BL/cyc) with k = +1, against the wave (a retrograde wave), and does not go
+    # back with the reverse wave. On the rigid, symmetric legs the troughs stick to the
+    # ground and the body travels with the wave: toward its tail, and headward with k = -1.
+    assert default_run['bl_per_cycle'] > 0.05
+    assert reverse_run['bl_per_cycle'] > -0.02
+    rigid, rigid_reverse = run_setting(LEGACY), run_setting(dict(LEGACY, k=-1.0))
+    assert rigid['bl_per_cycle'] < -0.02 and rigid_reverse['bl_per_cycle'] > 0.02
+    assert abs(rigid['bl_per_cycle'] + rigid_reverse['bl_per_cycle']) < 0.5 * abs(
+        rigid['bl_per_cycle'])
 
 
 def test_paper_cord_model_reaches_about_half_the_commanded_pitch(default_run):
@@ -84,3 +173,34 @@ def test_bad_settings_are_refused_by_name(setting, word):
         run_setting(setting)
     assert word in str(info.value)
     assert isinstance(info.value, (SettingError, ValueError))
+
+
+def _same_rows(first, second):
+    for key in first:
+        if key not in TIMING + ('servo_path',):
+            same = first[key] == second[key]
+            both_nan = first[key] != first[key] and second[key] != second[key]
+            assert same or both_nan, key
+
+
+@pytest.mark.parametrize('setting', [
+    {'frequency': 0.05},
+    {'frequency': 0.05, 'world': 'step'},
+], ids=['flat', 'step'])
+def test_the_precomputed_gait_gives_the_step_by_step_trajectory(setting):
+    # the open-loop gait, cords and servo angles computed before the run, MuJoCo stepped
+    # through them: bit for bit the loop that couples servos and physics every 2 ms
+    fast = run_setting(dict(setting))
+    again = run_setting(dict(setting))  # the plan kept from the first run
+    slow = run_setting(dict(setting), fast=False)
+    assert (fast['servo_path'], again['servo_path'], slow['servo_path']) == (
+        'precomputed', 'precomputed', 'coupled')
+    _same_rows(slow, fast)
+    _same_rows(slow, again)
+    assert fast['cycle_boundaries'] == slow['cycle_boundaries']
+
+
+def test_a_gait_the_speed_limit_shapes_runs_coupled():
+    # at 0.15 Hz the pulleys would need more than the no-load speed: the load decides
+    run = run_setting({'frequency': 0.15})
+    assert run['servo_path'] == 'coupled'

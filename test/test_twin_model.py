@@ -39,8 +39,8 @@ def test_paper_dimensions():
     model = mujoco.MjModel.from_xml_string(build_mjcf(ROBOT, TerrainParams()))
     assert (model.nbody, model.ntendon, model.nu) == (16, 8, 18)
     types = [int(t) for t in model.jnt_type]
-    assert types == [mujoco.mjtJoint.mjJNT_FREE, hinge, hinge] + [hinge, slide, hinge,
-                                                                   hinge] * 4
+    per_joint = [hinge, slide, hinge, hinge]  # pitch, length, then the next module's legs
+    assert types == [mujoco.mjtJoint.mjJNT_FREE, hinge, hinge] + per_joint * 4
     assert [model.actuator(i).name for i in range(8)] == [
         f'joint{j}_{side}' for j in range(1, 5) for side in ('upper', 'lower')]
 

@@ -14,6 +14,7 @@ import time
 from dynamixel_sdk import PacketHandler
 from geometry_msgs.msg import PoseArray, PoseStamped
 from harness import Harness, wait_for
+import numpy as np
 from periwave_ros.core import control_table as ct
 from periwave_ros.core.twin.model import RobotParams, TerrainParams
 from periwave_ros.core.twin.plant import default_axes, TwinPlant
@@ -142,3 +143,50 @@ def test_twin_refuses_a_bad_world_with_one_line():
     status = process.wait(timeout=30)
     err = process.stderr.read()
     assert status == 2 and 'sand' in err and 'Traceback' not in err
+
+
+def _coupled(servos, goals, per_goal, dt, tension):
+    out = []
+    for goal in goals:
+        for _ in range(per_goal):
+            servos.step(goal, tension, dt)
+            out.append(servos.angle.copy())
+    return np.array(out)
+
+
+@pytest.mark.parametrize('jump', [0.0, 0.0296, 0.2], ids=['slow', 'short ticks', 'fast'])
+def test_servo_plan_is_the_step_law_bit_for_bit(jump):
+    # goals [rad] a 10 ms tick apart that the axes reach within the tick; at tick 100 a jump
+    # they miss for a few ticks (just inside the no-load speed: the plan runs tick by tick,
+    # then vectorised again), or one that needs more than the no-load speed (refused: the
+    # load decides)
+    from periwave_ros.core.twin.servo import plan_unloaded, PulleyServos
+    robot = RobotParams()
+    rng = np.random.default_rng(1)
+    steps = rng.uniform(-0.004, 0.004, size=(300, 8))
+    steps[100] = jump
+    goals = np.cumsum(steps, axis=0)
+
+    def servos():
+        return PulleyServos(8, no_load_speed=robot.no_load_speed,
+                            stall_torque=robot.stall_torque, pulley_radius=robot.pulley_radius)
+
+    planned = plan_unloaded(servos(), goals, 5, 0.002)
+    if jump == 0.2:
+        assert planned is None
+        return
+    # at no load the coupled law is the plan exactly (under any load too, where the braking
+    # speed stays below the fully derated limit: test_servo_plan_is_checked_...)
+    assert np.array_equal(planned[0], _coupled(servos(), goals, 5, 0.002, np.zeros(8)))
+
+
+def test_servo_plan_is_checked_against_the_tensions_it_met():
+    from periwave_ros.core.twin.servo import LOAD_DERATING, PulleyServos, unloaded_plan_holds
+    robot = RobotParams()
+    servos = PulleyServos(8, no_load_speed=robot.no_load_speed, stall_torque=robot.stall_torque,
+                          pulley_radius=robot.pulley_radius)
+    # a braking speed above the fully derated limit holds at a light load, not at a heavy one
+    braking = np.full((1, 8), robot.no_load_speed * (1.0 - 0.5 * LOAD_DERATING))
+    light, heavy = np.full((1, 8), 10.0), np.full((1, 8), 200.0)
+    assert unloaded_plan_holds(servos, braking, light)
+    assert not unloaded_plan_holds(servos, braking, heavy)

@@ -14,18 +14,21 @@ start of the gait to its end (after the ramp-out), over the body length at ``l_e
 number of cycles the generator played (its integrated phase / 2 pi).
 """
 
+from collections import OrderedDict
 from dataclasses import dataclass, fields
 import math
 import time
-from typing import Any, Dict, List, Mapping
+from typing import Any, Dict, List, Mapping, Optional
 
+import mujoco
 import numpy as np
 
 from periwave_ros.core import config
 from periwave_ros.core.cables import cord_lengths, JointGeometry, MotorMapping
 from periwave_ros.core.gait import GaitGenerator
 from periwave_ros.core.twin.model import RobotParams, TerrainParams
-from periwave_ros.core.twin.servo import PulleyServos
+from periwave_ros.core.twin.servo import plan_unloaded, PulleyServos, risky_steps
+from periwave_ros.core.twin.servo import unloaded_plan_holds
 from periwave_ros.core.twin.sim import TwinSim
 
 GAIT_KEYS = ('phi', 'a_vert_deg', 'delta_l', 'l_ext', 'k', 'frequency')
@@ -41,7 +44,7 @@ MEASURED_KEYS = (
     'length_rms_error_m', 'bl_per_cycle', 'displacement_m', 'lateral_m', 'cycles_played',
     'body_length_m', 'robot_height_m', 'twin_cords', 'climbed', 'climb_time_s',
     'slack_fraction', 'sim_time_s', 'wall_time_s', 'real_time_factor', 'cycle_boundaries',
-    'start_heading')
+    'start_heading', 'servo_path', 'physics_unstable')
 
 
 class SettingError(ValueError):
@@ -113,10 +116,151 @@ class _Played:
     climbed_at: float = math.nan
     slack_samples: int = 0
     samples: int = 0
+    theta: float = 0.0          # the generator's integrated phase at the end [rad]
+    servo_path: str = 'coupled'
+
+
+@dataclass
+class _Plan:
+    """The open-loop gait, computed before the run: per gait tick and per servo step."""
+
+    alpha: np.ndarray       # ticks x joints, the commanded pitch [rad]
+    length: np.ndarray      # ticks x joints, the commanded length [m]
+    full: np.ndarray        # ticks, the envelope at full amplitude
+    cycle: np.ndarray       # ticks, the generator's cycle index after the tick
+    at_rest: np.ndarray     # ticks, the generator at rest after the tick
+    theta: np.ndarray       # ticks, the integrated phase after the tick [rad]
+    spools: Optional[np.ndarray]  # (ticks x servo steps) x cords [m], None: load-dependent
+    risky: np.ndarray       # servo steps whose braking speed a load could cut
+    braking: np.ndarray     # their braking speeds, risky steps x cords [rad/s]
+
+
+#: plans of the gaits run lately in this process (a fit runs the same gaits again and again)
+_PLANS: 'OrderedDict[tuple, _Plan]' = OrderedDict()
+PLAN_CACHE_SIZE = 16
+
+
+def _plan(servos, mapping, geometry, generator, rates: _Rates, max_time: float,
+          key: tuple) -> _Plan:
+    """
+    Run the generator, the cord equation and the servo law ahead of the physics.
+
+    The gait is open loop: the generator never sees the robot, so its samples and the pulley
+    goals are known before the run. The servo angles are too wherever the cord load cannot
+    change them (:func:`periwave_ros.core.twin.servo.plan_unloaded`); otherwise ``spools`` is
+    None and the run couples servos and physics step by step. Plans are kept (by every input
+    that decides them) for the next run of the same gait.
+    """
+    if key in _PLANS:
+        _PLANS.move_to_end(key)
+        return _PLANS[key]
+    samples, full, cycle, at_rest, theta = [], [], [], [], []
+    limit = int(max_time / rates.gait_dt) + 10  # past the loop's own time limit
+    while True:
+        sample = generator.step(rates.gait_dt)
+        samples.append(sample)
+        full.append(generator.state.envelope >= 1.0)
+        cycle.append(generator.state.cycle_index)
+        at_rest.append(generator.at_rest)
+        theta.append(generator.state.theta)
+        if generator.at_rest or len(samples) > limit:
+            break
+    alpha = np.array([s.alpha for s in samples])
+    length = np.array([s.length for s in samples])
+    upper, lower = cord_lengths(geometry, alpha, length)
+    goals = np.empty((len(samples), 2 * alpha.shape[1]))
+    goals[:, 0::2] = mapping.cord_to_angle(upper)  # cord order: joint1_upper, joint1_lower..
+    goals[:, 1::2] = mapping.cord_to_angle(lower)
+    planned = plan_unloaded(servos, goals, rates.servo_per_gait, rates.servo_dt)
+    spools, risky, braking = None, np.zeros(0, dtype=int), np.zeros((0, goals.shape[1]))
+    if planned is not None:
+        spools = mapping.angle_to_cord(planned[0])
+        risky = risky_steps(servos, planned[1])
+        braking = planned[1][risky]
+    plan = _Plan(alpha, length, np.array(full), np.array(cycle), np.array(at_rest),
+                 np.array(theta), spools, risky, braking)
+    _PLANS[key] = plan
+    while len(_PLANS) > PLAN_CACHE_SIZE:
+        _PLANS.popitem(last=False)
+    return plan
+
+
+def _play_planned(sim, plan: _Plan, rates: _Rates, max_time: float, frames,
+                  frame_rate: float, observe=None) -> _Played:
+    """Step the physics through a plan's spools: the loop of :func:`_play`, minus Python."""
+    start_time = sim.time
+    start_centre, _ = sim.body_pose()
+    played = _Played([], [(0.0, float(start_centre[0]), float(start_centre[1]))],
+                     servo_path='precomputed')
+    model, data = sim.model, sim.data
+    cords = sim._actuator_ids
+    ctrl = (data.ctrl[:len(cords)] if np.array_equal(cords, np.arange(len(cords)))
+            else None)
+    per_servo = rates.physics_per_servo
+    per_tick = rates.servo_per_gait
+    check_climb = sim.terrain.kind != 'flat' and sim.terrain.step_height > 0.0
+    spools = plan.spools
+    last_cycle, next_frame = 0, 0.0
+    step = mujoco.mj_step
+    # the ticks with a step whose servo motion a high cord load could have changed: the
+    # tensions there are kept and checked at the end
+    risky_ticks = np.zeros(len(plan.theta), dtype=bool)
+    risky_ticks[plan.risky // per_tick] = True
+    risky = set(plan.risky.tolist())
+    tensions = {}
+    for index in range(len(plan.theta)):
+        first = index * per_tick
+        if risky_ticks[index]:
+            for at in range(first, first + per_tick):
+                if at in risky:
+                    tensions[at] = sim.tensions()
+                data.ctrl[cords] = spools[at]
+                step(model, data, per_servo)
+        else:
+            for row in spools[first:first + per_tick]:
+                if ctrl is not None:
+                    ctrl[:] = row
+                else:
+                    data.ctrl[cords] = row
+                step(model, data, per_servo)
+        tick = index + 1
+        if observe is not None:
+            observe(sim, plan.alpha[index], plan.length[index])
+        if tick % rates.record_every == 0:
+            alpha, length = sim.joint_pose()
+            played.rows.append((sim.time, *sim.body_pose()[0], bool(plan.full[index]),
+                                *plan.alpha[index], *plan.length[index], *alpha, *length))
+            played.samples += 1
+            played.slack_samples += int(np.any(sim.tensions() <= 0.0))
+        if frames is not None and sim.time - start_time >= next_frame:
+            frames.write(data, sim.body_pose()[0])
+            next_frame += 1.0 / frame_rate
+        if plan.cycle[index] > last_cycle:
+            last_cycle = int(plan.cycle[index])
+            centre, _ = sim.body_pose()
+            played.boundaries.append((sim.time - start_time, float(centre[0]),
+                                      float(centre[1])))
+        if check_climb and math.isnan(played.climbed_at) and sim.pair_on_step():
+            played.climbed_at = sim.time - start_time
+        if plan.at_rest[index] or sim.time - start_time > max_time:
+            played.theta = float(plan.theta[index])
+            met = [at for at in plan.risky if at in tensions]
+            braking = plan.braking[:len(met)]
+            if met and not unloaded_plan_holds(_servos_of(sim), braking,
+                                               np.array([tensions[at] for at in met])):
+                played.servo_path = 'load decided'
+            return played
+    raise RuntimeError('the gait plan ended before the gait came to rest')  # never: see _plan
+
+
+def _servos_of(sim) -> PulleyServos:
+    robot = sim.robot
+    return PulleyServos(2 * robot.num_joints, no_load_speed=robot.no_load_speed,
+                        stall_torque=robot.stall_torque, pulley_radius=robot.pulley_radius)
 
 
 def _play(sim, servos, mapping, geometry, generator, rates: _Rates, max_time: float,
-          frames, frame_rate: float) -> _Played:
+          frames, frame_rate: float, observe=None) -> _Played:
     """Play the gait through the servos and the cords until it is at rest (or max_time)."""
     n = len(servos.angle) // 2
     start_time = sim.time
@@ -136,6 +280,8 @@ def _play(sim, servos, mapping, geometry, generator, rates: _Rates, max_time: fl
             sim.set_spools(mapping.angle_to_cord(servos.angle))
             sim.step(rates.physics_per_servo)
         tick += 1
+        if observe is not None:
+            observe(sim, sample.alpha, sample.length)
         if tick % rates.record_every == 0:
             alpha, length = sim.joint_pose()
             full = generator.state.envelope >= 1.0
@@ -154,15 +300,21 @@ def _play(sim, servos, mapping, geometry, generator, rates: _Rates, max_time: fl
         if math.isnan(played.climbed_at) and sim.pair_on_step():
             played.climbed_at = sim.time - start_time
         if generator.at_rest or sim.time - start_time > max_time:
+            played.theta = generator.state.theta
             return played
 
 
 def run_setting(setting: Mapping[str, Any], *, render_dir: str = '',
-                frame_rate: float = 2.0) -> Dict[str, Any]:
+                frame_rate: float = 2.0, fast: bool = True, observe=None) -> Dict[str, Any]:
     """
     Run one trial; return its result row (the setting, the model's numbers, timing).
 
     With ``render_dir``, PNG frames of the run (``frame_rate`` per simulated second) go there.
+    ``fast`` (default) computes the open-loop gait, the cords and the servo angles before the
+    run and steps MuJoCo through them (``servo_path`` 'precomputed' in the result): the same
+    trajectory bit for bit as the step-by-step loop (``fast=False``, or whenever the cord
+    load could change the servos' motion: ``servo_path`` 'coupled'). ``observe(sim, alpha,
+    length)``, if given, is called after every gait tick with the commanded pose.
     """
     values, robot, terrain, wave = _split(setting)
     wall_start = time.perf_counter()
@@ -189,13 +341,34 @@ def run_setting(setting: Mapping[str, Any], *, render_dir: str = '',
     start_centre, start_quaternion = sim.body_pose()
     start_time = sim.time
     max_time = (values['cycles'] / max(wave.frequency, 1e-9) + 4 * values['ramp_time'] + 5.0)
-    played = _play(sim, servos, mapping, geometry, generator, rates, max_time, frames,
-                   frame_rate)
+    plan = None
+    if fast:
+        key = (repr(wave), repr(generator.limits), float(values['ramp_time']),
+               int(values['cycles']), repr(rates), repr(geometry), mapping.pulley_radius,
+               mapping.reference_length, mapping.direction, robot.no_load_speed,
+               robot.stall_torque, robot.pulley_radius, max_time)
+        plan = _plan(servos, mapping, geometry, generator, rates, max_time, key)
+        if plan.spools is None:  # the load decides: the coupled loop from the start
+            generator = GaitGenerator(target=wave, limits=config.slew_limits(
+                config.GAIT_TABLE.defaults()), ramp_time=float(values['ramp_time']),
+                cycles=int(values['cycles']))
+            generator.start()
+            plan = None
+    if plan is not None:
+        played = _play_planned(sim, plan, rates, max_time, frames, frame_rate, observe)
+        if played.servo_path == 'load decided':  # a cord load would have slowed a servo
+            if frames is not None:
+                frames.close()
+            return run_setting(setting, render_dir=render_dir, frame_rate=frame_rate,
+                               fast=False, observe=observe)
+    else:
+        played = _play(sim, servos, mapping, geometry, generator, rates, max_time, frames,
+                       frame_rate, observe)
     wall = time.perf_counter() - wall_start
     if frames is not None:
         frames.close()
     end_centre, _ = sim.body_pose()
-    played_cycles = generator.state.theta / (2 * math.pi)
+    played_cycles = played.theta / (2 * math.pi)
     body_length = robot.body_length(wave.l_ext)
     displacement = float(end_centre[0] - start_centre[0])
     result = dict(values)
@@ -216,6 +389,8 @@ def run_setting(setting: Mapping[str, Any], *, render_dir: str = '',
         'real_time_factor': (sim.time) / wall if wall > 0 else math.inf,
         'cycle_boundaries': played.boundaries,
         'start_heading': _yaw(start_quaternion),
+        'servo_path': played.servo_path,
+        'physics_unstable': bool(sim.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number),
     })
     return result
 
