@@ -4,8 +4,9 @@ Convergence study of the twin's contact physics: BL/cyc against finer solver set
 For each solver knob (timestep, noslip iterations, friction cone, impratio, contact solref time
 constant) the script runs the same gaits with the knob at the base value and at each of the
 study's other values, everything else at the base, and prints BL/cyc and its change from the
-base, relative to the base's |BL/cyc|. A base is converged for a knob when every *finer* value
-moves every gait by less than ``--tolerance`` (3 %). Runs go to a process pool
+base, relative to the largest |BL/cyc| of the gaits at the base (a gait that hardly moves has
+no relative change worth the name). A base is converged for a knob when no *finer* value
+moves any gait by ``--tolerance`` (3 %) of that or more. Runs go to a process pool
 (``--workers``, default 1: the machine is shared) and are pure functions of their settings.
 
 Run: ``PYTHONPATH=. python benchmarks/bench_twin_convergence.py [--workers 1] [--cycles 1]
@@ -31,7 +32,7 @@ KNOBS = {
     'solver_noslip_iterations': [0, 10, 30],
     'solver_cone': ['pyramidal', 'elliptic'],
     'solver_impratio': [1.0, 10.0, 30.0],
-    'contact_timeconst': [0.04, 0.02, 0.01],
+    'contact_timeconst': [0.04, 0.02, 0.01, 0.005, 0.0025],
 }
 
 
@@ -53,13 +54,14 @@ def run(setting):
     return setting, result['bl_per_cycle'], time.perf_counter() - start
 
 
-def plan(base, cycles, only):
+def plan(base, cycles, only, base_value, finer_only):
     """Return the settings to run: the base and every other value of each knob, per gait."""
     runs = []
     for knob, values in KNOBS.items():
         if only and knob not in only:
             continue
-        for value in values:
+        at = values.index(base_value[knob]) if base_value[knob] in values else 0
+        for value in values[at:] if finer_only else values:
             for gait, changes in GAITS.items():
                 setting = dict(base, cycles=cycles, **changes)
                 setting[knob] = value
@@ -79,6 +81,8 @@ def main() -> None:
     parser.add_argument('--base', action='append', default=[], metavar='KEY=VALUE',
                         help='the candidate defaults (RobotParams fields)')
     parser.add_argument('--only', default='', help='comma-separated knobs (default: all)')
+    parser.add_argument('--finer-only', action='store_true',
+                        help='run only the base and the finer values of each knob')
     args = parser.parse_args()
     base = {}
     for item in args.base:
@@ -88,7 +92,7 @@ def main() -> None:
     from periwave_ros.core.twin.model import RobotParams
     defaults = RobotParams()
     base_value = {knob: base.get(knob, getattr(defaults, knob)) for knob in KNOBS}
-    runs = plan(base, args.cycles, only)
+    runs = plan(base, args.cycles, only, base_value, args.finer_only)
     print(f'load average before: {os.getloadavg()}; base {base or "defaults"}')
     started = time.perf_counter()
 
@@ -114,10 +118,15 @@ def main() -> None:
             continue
         base_index = values.index(base_value[knob]) if base_value[knob] in values else None
         for index, value in enumerate(values):
+            if (knob, value, next(iter(GAITS))) not in speeds:
+                continue
             row = [speeds[(knob, value, g)] for g in GAITS]
             reference = [speeds[(knob, base_value[knob], g)] for g in GAITS] \
                 if base_index is not None else row
-            change = max(abs(a - b) / max(abs(b), 1e-9) for a, b in zip(row, reference))
+            # relative to the base's fastest gait: a gait that hardly moves has no relative
+            # change worth the name
+            scale = max(max(abs(b) for b in reference), 1e-9)
+            change = max(abs(a - b) for a, b in zip(row, reference)) / scale
             finer = base_index is not None and index > base_index
             if finer:
                 verdict[knob] = max(verdict.get(knob, 0.0), change)

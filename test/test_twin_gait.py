@@ -22,7 +22,8 @@ TIMING = ('wall_time_s', 'real_time_factor')
 
 #: the rigid, symmetric leg of the twin before issue 23
 LEGACY = {'leg_model': 'rigid', 'leg_upper_rake_deg': 0.0, 'leg_lower_rake_deg': 0.0,
-          'leg_lower_tilt_deg': 15.0, 'solver_cone': 'pyramidal'}
+          'leg_lower_tilt_deg': 15.0, 'solver_cone': 'pyramidal', 'solver_impratio': 1.0,
+          'solver_noslip_iterations': 0, 'contact_timeconst': 0.02}
 
 
 class JointWatch:
@@ -105,9 +106,8 @@ def test_fig4_the_best_phase_extends_a_lifted_straight_joint_the_worst_contracts
     # Paper, Fig. 4: "Beneficial synchronization happens when joint extends while being
     # lifted and straight" (phi = 3 pi / 2), "detrimental ... contracts while being lifted
     # and straight" (phi = pi). On the twin (one-way legs, k = +1): a joint within 30 % of
-    # A_vert of straight and 5 mm above the median joint lengthens in 80 % of those samples
-    # at 3 pi / 2 and in 42 % at pi. Under the other pitch sign or joint numbering the
-    # lifted straight joints would be the others (the lowered straight ones: 20 % / 58 %).
+    # A_vert of straight and 5 mm above the median joint lengthens in 83 % of those samples
+    # at 3 pi / 2 and in 47 % at pi (the lowered straight ones do the opposite: 15 % / 54 %).
     best = default_watch[1].extending_while_lifted_and_straight(math.radians(35.0))
     watch = JointWatch()
     run_setting({'phi': math.pi}, observe=watch)
@@ -121,8 +121,8 @@ def test_k_plus_1_walks_head_first_on_one_way_legs_and_tailward_on_rigid_ones(
     # positive BL/cyc) with k = +1, against the wave (a retrograde wave), and does not go
     # back with the reverse wave. On the rigid, symmetric legs the troughs stick to the
     # ground and the body travels with the wave: toward its tail, and headward with k = -1.
-    assert default_run['bl_per_cycle'] > 0.05
-    assert reverse_run['bl_per_cycle'] > -0.02
+    assert default_run['bl_per_cycle'] > 0.02
+    assert reverse_run['bl_per_cycle'] > -0.01
     rigid, rigid_reverse = run_setting(LEGACY), run_setting(dict(LEGACY, k=-1.0))
     assert rigid['bl_per_cycle'] < -0.02 and rigid_reverse['bl_per_cycle'] > 0.02
     assert abs(rigid['bl_per_cycle'] + rigid_reverse['bl_per_cycle']) < 0.5 * abs(
@@ -204,3 +204,12 @@ def test_a_gait_the_speed_limit_shapes_runs_coupled():
     # at 0.15 Hz the pulleys would need more than the no-load speed: the load decides
     run = run_setting({'frequency': 0.15})
     assert run['servo_path'] == 'coupled'
+
+
+def test_the_converged_solver_defaults_hold_at_a_finer_setting(default_run):
+    # benchmarks/bench_twin_convergence.py (docs/twin.md): at the defaults, 30 noslip
+    # iterations instead of 10 moved BL/cyc by 1.2 % (0 iterations changed the sign at phi = pi)
+    finer = run_setting({'solver_noslip_iterations': 30})
+    assert default_run['servo_path'] == finer['servo_path'] == 'precomputed'
+    assert abs(finer['bl_per_cycle'] - default_run['bl_per_cycle']) < 0.03 * abs(
+        default_run['bl_per_cycle'])

@@ -18,7 +18,8 @@ import pytest
 ROBOT = RobotParams()
 #: the rigid, symmetric leg of the twin before issue 23 (its README table)
 LEGACY = {'leg_model': 'rigid', 'leg_upper_rake_deg': 0.0, 'leg_lower_rake_deg': 0.0,
-          'leg_lower_tilt_deg': 15.0, 'solver_cone': 'pyramidal'}
+          'leg_lower_tilt_deg': 15.0, 'solver_cone': 'pyramidal', 'solver_impratio': 1.0,
+          'solver_noslip_iterations': 0, 'contact_timeconst': 0.02}
 RIGID = RobotParams(**LEGACY)
 GEOMETRIC = JointGeometry(cord_model='geometric')
 PAPER = JointGeometry()

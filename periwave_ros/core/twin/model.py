@@ -127,18 +127,22 @@ class RobotParams:
     stall_torque: float = _spec(1.4, 'e-Manual: 2XL430-W250 1.4 N m at 11.1 V', 'N m')
     no_load_speed: float = _spec(57.0 * 2 * math.pi / 60, 'e-Manual: 57 rpm at 11.1 V',
                                  'rad/s')
-    timestep: float = _spec(0.001, 'derived: convergence study (docs/twin.md); 1 ms: '
-                            'stiffest cord mode ~ 130 Hz, 8 steps a period', 's')
-    solver_cone: str = _spec('elliptic', 'derived: convergence study (docs/twin.md); MuJoCo '
-                             'friction cone, pyramidal or elliptic')
-    solver_impratio: float = _spec(1.0, 'derived: convergence study (docs/twin.md); MuJoCo '
-                                   'impratio (frictional over normal impedance)')
-    solver_noslip_iterations: int = _spec(0, 'derived: convergence study (docs/twin.md); '
-                                          'MuJoCo noslip_iterations (0: off)')
-    contact_timeconst: float = _spec(0.02, 'derived: convergence study (docs/twin.md); '
-                                     "contact solref time constant (MuJoCo's default)", 's')
-    contact_dampratio: float = _spec(1.0, 'derived: convergence study (docs/twin.md); '
-                                     "contact solref damping ratio (MuJoCo's default)")
+    timestep: float = _spec(0.001, 'derived: convergence study (docs/twin.md): 0.5 ms '
+                            'moves BL/cyc by 7 %; 1 ms: stiffest cord mode ~ 130 Hz, 8 steps '
+                            'a period', 's')
+    solver_cone: str = _spec('elliptic', 'derived: convergence study (docs/twin.md): MuJoCo '
+                             'friction cone, pyramidal or elliptic (the finer)')
+    solver_impratio: float = _spec(10.0, 'derived: convergence study (docs/twin.md): MuJoCo '
+                                   'impratio; 30 moves BL/cyc by 1.2 %, 1 by 8 %')
+    solver_noslip_iterations: int = _spec(10, 'derived: convergence study (docs/twin.md): '
+                                          'MuJoCo noslip_iterations; 30 moves BL/cyc by '
+                                          '1.2 %, 0 (off) changes its sign at phi = pi')
+    contact_timeconst: float = _spec(0.005, 'derived: convergence study (docs/twin.md): '
+                                     'contact solref time constant, a contact compliance '
+                                     'that does not converge (0.01 / 0.005 / 0.0025 s: '
+                                     '+0.057 / +0.041 / +0.058 BL/cyc): fit it', 's')
+    contact_dampratio: float = _spec(1.0, "assumed: contact solref damping ratio (MuJoCo's "
+                                     'default)')
 
     def __post_init__(self):
         positive = ('module_diameter', 'module_length', 'legged_section_length',
