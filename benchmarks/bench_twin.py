@@ -39,7 +39,8 @@ TWIN_LINE = re.compile(r'twin: real-time factor ([.0-9]+) over ([.0-9]+) s')
 
 
 def one_run(setting, fast=True, cold=True):
-    """Return (wall-clock, CPU-time) real-time factors of one run, the whole loop.
+    """
+    Return (wall-clock, CPU-time) real-time factors of one run, the whole loop.
 
     ``fast``: the precomputed gait (the default path); ``cold``: its plan computed in this run
     (the first run of a gait in a process), else kept from the previous run of the same gait
@@ -54,17 +55,17 @@ def one_run(setting, fast=True, cold=True):
     return result['real_time_factor'], result['sim_time_s'] / cpu
 
 
-def physics_only(world: str, seconds: float = 20.0) -> float:
-    """Return the real-time factor of mj_step alone, the robot standing on ``world``."""
+def physics_only(world: str, seconds: float = 20.0):
+    """Return the (wall, CPU) real-time factors of mj_step alone, the robot standing."""
     from periwave_ros.core.twin.model import RobotParams, TerrainParams
     from periwave_ros.core.twin.sim import TwinSim
     robot = RobotParams()
     sim = TwinSim(robot, TerrainParams(kind=world))
     sim.reset(0.015)
     steps = int(seconds / robot.timestep)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     sim.step(steps)
-    return seconds / (time.perf_counter() - start)
+    return seconds / (time.perf_counter() - start), seconds / (time.process_time() - cpu)
 
 
 def sweep_throughput(workers: int):
@@ -141,17 +142,20 @@ def main() -> None:
             cold.append(one_run({'world': world}))
             warm.append(one_run({'world': world}, cold=False))
             coupled.append(one_run({'world': world}, fast=False))
-        alone = statistics.median(physics)
+        alone = statistics.median(p[0] for p in physics)
+        alone_cpu = statistics.median(p[1] for p in physics)
 
         def line(name, runs):
             wall = statistics.median(r[0] for r in runs)
             cpu = statistics.median(r[1] for r in runs)
-            ratios = ', '.join(f'{r[0] / p:.2f}' for r, p in zip(runs, physics))
-            return (f'  {name:<34}: {wall:6.1f}x real time ({cpu:6.1f}x per CPU s), '
-                    f'{wall / alone:.2f} x physics alone (per repeat: {ratios})')
+            ratios = ', '.join(f'{r[1] / p[1]:.2f}' for r, p in zip(runs, physics))
+            return (f'  {name:<34}: {wall:6.1f}x real time, {cpu:6.1f}x per CPU s: '
+                    f'{cpu / alone_cpu:.2f} x physics alone per CPU s ({wall / alone:.2f} by '
+                    f'the wall clock; per repeat, CPU: {ratios})')
 
-        print(f'{world}: physics alone (mj_step, standing) {alone:6.1f}x real time '
-              f'(runs: {", ".join(f"{x:.1f}" for x in physics)})')
+        print(f'{world}: physics alone (mj_step, standing) {alone:6.1f}x real time, '
+              f'{alone_cpu:6.1f}x per CPU s (runs: '
+              f'{", ".join(f"{p[0]:.1f}/{p[1]:.1f}" for p in physics)})')
         print(line('whole loop, precomputed, warm plan', warm))
         print(line('whole loop, precomputed, cold plan', cold))
         print(line('whole loop, coupled (before)', coupled))

@@ -87,10 +87,15 @@ def test_command_line_refuses_a_bad_protocol_with_one_line(tmp_path):
 
 
 def test_a_trials_protocol_goes_through_analyze_s_outputs(tmp_path):
-    # the shipped smoke protocol (params/protocols/smoke.yaml): two settings, one cycle each
+    # the shipped smoke protocol (params/protocols/smoke.yaml): two settings, one cycle each.
+    # On the rigid legs of before: at its brisk 0.15 Hz the one-way legs hardly move the body
+    # (0.0004 BL/cyc), and two measures of no speed cannot agree to 25 %
     out = tmp_path / 'smoke'
+    rigid = ['leg_model=rigid', 'leg_upper_rake_deg=0', 'leg_lower_rake_deg=0',
+             'leg_lower_tilt_deg=15']
     done = subprocess.run([sys.executable, '-m', 'periwave_ros.twin_sweep',
-                           'params/protocols/smoke.yaml', '--out', str(out), '--workers', '2'],
+                           'params/protocols/smoke.yaml', '--out', str(out), '--workers', '2']
+                          + [arg for item in rigid for arg in ('--set', item)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     rows = [r for r in csv.reader(open(out / 'trials.csv')) if r and not r[0].startswith('#')]
