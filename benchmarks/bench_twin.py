@@ -6,8 +6,9 @@ Figures:
 * real-time factor (simulated s per wall s, and per CPU s of the process: the figure a
   core of its own would give, whatever the load) of one default run (one cycle of the paper's
   39.5 s wave on flat ground, the whole loop: gait, cords, servo model, physics), in this
-  process, on one core, beside MuJoCo's physics alone (mj_step only, the robot standing) in
-  the same run, as a ratio (goal >= 0.9 on flat ground): the precomputed path with its plan
+  process, on one core, beside MuJoCo's physics alone on the same trajectory (the run's own
+  controls through ``mujoco.rollout``, no Python) in the same run, as a ratio (goal >= 0.9
+  on flat ground; also the robot standing under mj_step): the precomputed path with its plan
   kept from a previous run of the gait (a fit), with the plan made in the run (cold), and
   the coupled loop of before. Also step and rugose ground;
 * sweep throughput with a 2-process pool (runs/h and simulated s per wall s) on an
@@ -65,6 +66,36 @@ def physics_only(world: str, seconds: float = 20.0):
     steps = int(seconds / robot.timestep)
     start, cpu = time.perf_counter(), time.process_time()
     sim.step(steps)
+    return seconds / (time.perf_counter() - start), seconds / (time.process_time() - cpu)
+
+
+def physics_of_the_run(world: str):
+    """
+    Return (wall, CPU) real-time factors of MuJoCo alone on one run's own trajectory.
+
+    The run's precomputed spools (the plan one_run left), stepped from the settled start by
+    ``mujoco.rollout`` in one native call: the physics of the walking robot, no Python.
+    """
+    import mujoco
+    from mujoco import rollout
+    import numpy as np
+    from periwave_ros.core.twin import offline
+    from periwave_ros.core.twin.sim import TwinSim
+    plan = next(reversed(offline._PLANS.values()))
+    values, robot, terrain, wave = offline._split({'world': world})
+    sim = TwinSim(robot, terrain)
+    sim.reset(wave.l_ext, spools=np.full(2 * robot.num_joints, robot.geometry_d + wave.l_ext))
+    sim.step(int(round(values['settle_time'] / robot.timestep)))
+    per_servo = offline._rates(values, robot.timestep).physics_per_servo
+    control = np.zeros((len(plan.spools) * per_servo, sim.model.nu))
+    control[:, sim._actuator_ids] = np.repeat(plan.spools, per_servo, axis=0)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state = np.empty(mujoco.mj_stateSize(sim.model, spec))
+    mujoco.mj_getState(sim.model, sim.data, state, spec)
+    start, cpu = time.perf_counter(), time.process_time()
+    rollout.rollout(sim.model, sim.data, state, control[None],
+                    initial_warmstart=np.array(sim.data.qacc_warmstart)[None])
+    seconds = len(control) * robot.timestep
     return seconds / (time.perf_counter() - start), seconds / (time.process_time() - cpu)
 
 
@@ -135,11 +166,12 @@ def main() -> None:
         print(f'load average after: {os.getloadavg()}')
         return
     for world in args.worlds.split(','):
-        physics, cold, warm, coupled = [], [], [], []
+        physics, standing, cold, warm, coupled = [], [], [], [], []
         one_run({'world': world})  # load the modules once
-        for _ in range(args.repeats):  # interleaved: the load moves all four alike
-            physics.append(physics_only(world))
+        for _ in range(args.repeats):  # interleaved: the load moves all of them alike
+            standing.append(physics_only(world))
             cold.append(one_run({'world': world}))
+            physics.append(physics_of_the_run(world))
             warm.append(one_run({'world': world}, cold=False))
             coupled.append(one_run({'world': world}, fast=False))
         alone = statistics.median(p[0] for p in physics)
@@ -153,9 +185,10 @@ def main() -> None:
                     f'{cpu / alone_cpu:.2f} x physics alone per CPU s ({wall / alone:.2f} by '
                     f'the wall clock; per repeat, CPU: {ratios})')
 
-        print(f'{world}: physics alone (mj_step, standing) {alone:6.1f}x real time, '
-              f'{alone_cpu:6.1f}x per CPU s (runs: '
-              f'{", ".join(f"{p[0]:.1f}/{p[1]:.1f}" for p in physics)})')
+        print(f'{world}: physics alone (rollout of the run\'s own controls) {alone:6.1f}x real '
+              f'time, {alone_cpu:6.1f}x per CPU s (runs, wall/CPU: '
+              f'{", ".join(f"{p[0]:.1f}/{p[1]:.1f}" for p in physics)}); the robot standing '
+              f'(mj_step): {statistics.median(p[1] for p in standing):.1f}x per CPU s')
         print(line('whole loop, precomputed, warm plan', warm))
         print(line('whole loop, precomputed, cold plan', cold))
         print(line('whole loop, coupled (before)', coupled))

@@ -21,6 +21,7 @@ import time
 from typing import Any, Dict, List, Mapping, Optional
 
 import mujoco
+from mujoco import rollout
 import numpy as np
 
 from periwave_ros.core import config
@@ -208,7 +209,34 @@ def _play_planned(sim, plan: _Plan, rates: _Rates, max_time: float, frames,
     risky_ticks[plan.risky // per_tick] = True
     risky = set(plan.risky.tolist())
     tensions = {}
-    for index in range(len(plan.theta)):
+    # quiet ticks: nothing to record, check or watch after them; runs of them go to MuJoCo's
+    # rollout in one call (no Python between the steps)
+    ticks = len(plan.theta)
+    numbers = np.arange(1, ticks + 1)
+    quiet = ~risky_ticks & (numbers % rates.record_every != 0) & ~plan.at_rest
+    quiet &= np.concatenate([[plan.cycle[0] == 0], plan.cycle[1:] == plan.cycle[:-1]])
+    quiet &= numbers * rates.gait_dt < max_time - 1.0  # the time limit is checked per tick
+    if observe is not None or frames is not None or check_climb:
+        quiet[:] = False
+    quiet_end = np.empty(ticks, dtype=int)  # the first loud tick at or after each tick
+    following = ticks
+    for at in range(ticks - 1, -1, -1):
+        following = following if quiet[at] else at
+        quiet_end[at] = following
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state = np.empty(mujoco.mj_stateSize(model, spec))
+    index = 0
+    while index < ticks:
+        if quiet[index]:
+            end = int(quiet_end[index])
+            rows = np.repeat(spools[index * per_tick:end * per_tick], per_servo, axis=0)
+            control = np.tile(np.array(data.ctrl), (len(rows), 1))
+            control[:, cords] = rows
+            mujoco.mj_getState(model, data, state, spec)
+            rollout.rollout(model, data, state, control[None],
+                            initial_warmstart=np.array(data.qacc_warmstart)[None])
+            index = end
+            continue
         first = index * per_tick
         if risky_ticks[index]:
             for at in range(first, first + per_tick):
@@ -250,6 +278,7 @@ def _play_planned(sim, plan: _Plan, rates: _Rates, max_time: float, frames,
                                                np.array([tensions[at] for at in met])):
                 played.servo_path = 'load decided'
             return played
+        index += 1
     raise RuntimeError('the gait plan ended before the gait came to rest')  # never: see _plan
 
 
