@@ -32,8 +32,8 @@
   <exec_depend>dynamixel_sdk</exec_depend>
   <!-- pip-only: these Python distributions have no rosdep key we could confirm; they are
        installed with pip (setup.py install_requires, requirements.txt, the README):
-       mcap mcap-ros2-support mujoco dask[distributed] optuna cma foxglove-sdk
-       (and, for the tests, rosbags websocket-client) -->
+       mcap mcap-ros2-support rosbags mujoco dask[distributed] optuna cma foxglove-sdk
+       (and, for the tests, websocket-client) -->
   <!-- launch/periwave.launch.py: launch_ros's lifecycle events; `ros2 service call` for the
        virtual robot's calibration -->
   <exec_depend>launch</exec_depend>

@@ -49,6 +49,7 @@ setup(
         'dynamixel-sdk',
         'mcap',
         'mcap-ros2-support',
+        'rosbags',  # metadata.yaml and the QoS YAML of bags
         'matplotlib',  # analyze's figures, the twin's renders
         'scipy',  # the analysis
         'pandas',  # the analysis

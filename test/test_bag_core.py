@@ -221,18 +221,6 @@ def test_late_messages_are_sorted_or_clamped(tmp_path):
     assert times == [T0 + 10, T0 + 20, T0 + 30, T0 + 30]
 
 
-def test_reorder_window_sorts_late_messages_in(tmp_path):
-    with BagWriter(tmp_path / 'w', flush_period_s=10.0, reorder_window_s=5.0) as writer:
-        writer.add_topic('/joint_states', JOINT_STATE)
-        writer.write('/joint_states', joint_state_bytes(0), T0 + 10)
-        writer.write('/joint_states', joint_state_bytes(0), T0 + 8 * 10**9)
-        writer.flush()                   # writes T0+10 only: T0+8 s is inside the window
-        writer.write('/joint_states', joint_state_bytes(0), T0 + 5 * 10**9)   # late, sorted in
-        assert writer.clamped_count == 0
-    with open_bag(tmp_path / 'w') as reader:
-        assert [m.log_time_ns - T0 for m in reader.messages()] == [10, 5 * 10**9, 8 * 10**9]
-
-
 def test_refuses_to_overwrite_a_bag(tmp_path):
     write_joint_bag(tmp_path / 'x', 3)
     with pytest.raises(BagWriteError, match='refusing'):

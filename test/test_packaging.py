@@ -27,6 +27,7 @@ IMPORT_DISTRIBUTIONS = {
     'dynamixel_sdk': 'dynamixel-sdk',
     'mcap': 'mcap',
     'mcap_ros2': 'mcap-ros2-support',
+    'rosbags': 'rosbags',
     'matplotlib': 'matplotlib',
     'mujoco': 'mujoco',
     'dask': 'dask',

@@ -1,9 +1,10 @@
 """
 ``metadata.yaml``: the rosbag2 bag information (version 9, as Jazzy writes it).
 
-One module for the writer (at close), repair (regenerated from the files) and the reader
-(read, and checked against the files). Its counts describe complete files only: a file that
-could not be finished is never described (see :meth:`BagWriter.close`).
+The mapping is ``rosbags.rosbag2``'s ``Metadata`` (its QoS lists by ``dump_qos_v9``); this
+module counts it from the files and writes it atomically. One module for the writer (at
+close), repair (regenerated from the files) and the reader. Its counts describe complete
+files only: a file that could not be finished is never described (see ``BagWriter.close``).
 """
 
 from collections.abc import Mapping, Sequence
@@ -12,9 +13,11 @@ import os
 from pathlib import Path
 from typing import Any, BinaryIO, Callable
 
+from rosbags.rosbag2.metadata import Metadata
 import yaml
 
 from .errors import BagWriteError
+from .qos import offers_as_v9, parse_offers
 
 METADATA_FILE = 'metadata.yaml'
 METADATA_VERSION = 9
@@ -47,66 +50,46 @@ class FileSummary:
     message_count: int = 0
 
 
-class _MetadataDumper(yaml.SafeDumper):
-    """Indent sequences under their key, as yaml-cpp does."""
-
-    def increase_indent(self, flow=False, indentless=False):
-        return super().increase_indent(flow, False)
-
-
-_MetadataDumper.add_representer(
-    type(None), lambda dumper, _: dumper.represent_scalar('tag:yaml.org,2002:null', '~'))
+def _qos_list(text: str) -> list:
+    try:
+        return offers_as_v9(parse_offers(text))
+    except ValueError:
+        return []
 
 
 def bag_metadata(files: Sequence[FileSummary], topics: Sequence[TopicSummary], *,
                  custom_data: Mapping[str, str] | None = None,
-                 ros_distro: str = ROS_DISTRO) -> dict[str, Any]:
+                 ros_distro: str = ROS_DISTRO) -> Metadata:
     """Return the ``rosbag2_bagfile_information`` mapping (version 9) for a bag."""
     counted = [f for f in files if f.message_count]
     start = min((f.start_time_ns for f in counted), default=0)
     end = max((f.end_time_ns for f in counted), default=0)
-    topic_entries = []
-    for topic in topics:
-        try:
-            qos = yaml.safe_load(topic.offered_qos_profiles or '') or []
-        except yaml.YAMLError:
-            qos = []
-        topic_entries.append({
+    return Metadata(
+        version=METADATA_VERSION, storage_identifier='mcap',
+        duration={'nanoseconds': int(end - start)},
+        starting_time={'nanoseconds_since_epoch': int(start)},
+        message_count=int(sum(f.message_count for f in files)),
+        topics_with_message_count=[{
             'topic_metadata': {
-                'name': topic.name,
-                'type': topic.type_name,
-                'serialization_format': topic.serialization_format,
-                'offered_qos_profiles': qos,
-                'type_description_hash': topic.type_description_hash,
-            },
-            'message_count': int(topic.message_count),
-        })
-    return {
-        'version': METADATA_VERSION,
-        'storage_identifier': 'mcap',
-        'duration': {'nanoseconds': int(end - start)},
-        'starting_time': {'nanoseconds_since_epoch': int(start)},
-        'message_count': int(sum(f.message_count for f in files)),
-        'topics_with_message_count': topic_entries,
-        'compression_format': '',
-        'compression_mode': '',
-        'relative_file_paths': [f.path for f in files],
-        'files': [{
-            'path': f.path,
-            'starting_time': {'nanoseconds_since_epoch': int(f.start_time_ns)},
-            'duration': {'nanoseconds': int(f.end_time_ns - f.start_time_ns)},
-            'message_count': int(f.message_count),
-        } for f in files],
-        'custom_data': {str(k): str(v) for k, v in custom_data.items()} if custom_data else None,
-        'ros_distro': ros_distro,
-    }
+                'name': t.name, 'type': t.type_name,
+                'serialization_format': t.serialization_format,
+                'offered_qos_profiles': _qos_list(t.offered_qos_profiles),
+                'type_description_hash': t.type_description_hash},
+            'message_count': int(t.message_count)} for t in topics],
+        compression_format='', compression_mode='',
+        relative_file_paths=[f.path for f in files],
+        files=[{'path': f.path,
+                'starting_time': {'nanoseconds_since_epoch': int(f.start_time_ns)},
+                'duration': {'nanoseconds': int(f.end_time_ns - f.start_time_ns)},
+                'message_count': int(f.message_count)} for f in files],
+        custom_data={str(k): str(v) for k, v in custom_data.items()} if custom_data else None,
+        ros_distro=ros_distro)
 
 
 def dump_metadata_yaml(information: Mapping[str, Any], *, wrap: bool = True) -> str:
     """Serialize bag information; ``wrap`` adds the ``rosbag2_bagfile_information`` key."""
     document = {'rosbag2_bagfile_information': dict(information)} if wrap else dict(information)
-    return yaml.dump(document, Dumper=_MetadataDumper, sort_keys=False,
-                     default_flow_style=False, width=1 << 30)
+    return yaml.safe_dump(document, sort_keys=False, default_flow_style=False, width=1 << 30)
 
 
 def write_metadata_yaml(bag_dir: str | Path, information: Mapping[str, Any], *,
@@ -139,11 +122,7 @@ def write_metadata_yaml(bag_dir: str | Path, information: Mapping[str, Any], *,
 
 
 def read_metadata_yaml(bag_dir: str | Path) -> tuple[dict[str, Any] | None, str]:
-    """
-    Return (``rosbag2_bagfile_information``, '') or (None, why it is unreadable).
-
-    A missing file gives (None, '').
-    """
+    """Return (``rosbag2_bagfile_information``, '') or (None, why it is unreadable); absent: ''."""
     path = Path(bag_dir) / METADATA_FILE
     if not path.is_file():
         return None, ''

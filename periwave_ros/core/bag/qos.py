@@ -7,30 +7,27 @@ and the player (what to offer). Plain values, no rclpy:
 * the recorder requests *reliable* only if every current publisher offers reliable, and
   *transient local* only if every publisher offers it — the weakest offer wins, so the
   subscription connects to all of them;
-* the offers are stored per topic as the YAML text of metadata version 9 (policy names as
-  strings, durations as ``sec``/``nsec``), the ``offered_qos_profiles`` field of the MCAP
-  channel and of ``metadata.yaml``;
+* the offers are stored per topic as the YAML text of metadata version 9, the
+  ``offered_qos_profiles`` field of the MCAP channel and of ``metadata.yaml``; that text is
+  read and written by ``rosbags.rosbag2`` (``parse_qos``, any metadata version; ``dump_qos_v9``);
 * the player offers the recorded profile if all recorded offers agree on the policies that
   decide compatibility, otherwise rosbag2's default (reliable, volatile).
 """
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import Any, List, Mapping, Sequence, Tuple
 
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability
+from rosbags.interfaces import QosTime
+from rosbags.rosbag2.errors import ReaderError
+from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
 import yaml
 
 #: rmw's "infinite" duration, as rosbag2 writes it (``sec: 9223372036, nsec: 854775807``).
 DURATION_INFINITE_NS = 0x7FFFFFFFFFFFFFFF
 _NS_PER_S = 1_000_000_000
-
-# Integer codes used by metadata versions <= 8 (rmw enum values), for reading old bags.
-_HISTORY_CODES = {0: 'system_default', 1: 'keep_last', 2: 'keep_all', 3: 'unknown'}
-_RELIABILITY_CODES = {0: 'system_default', 1: 'reliable', 2: 'best_effort', 3: 'unknown',
-                      4: 'best_available'}
-_DURABILITY_CODES = {0: 'system_default', 1: 'transient_local', 2: 'volatile', 3: 'unknown',
-                     4: 'best_available'}
-_LIVELINESS_CODES = {0: 'system_default', 1: 'automatic', 2: 'manual_by_node',
-                     3: 'manual_by_topic', 4: 'unknown', 5: 'best_available'}
+# Foxy-era "infinite" values (Fast DDS, Cyclone, Connext) mean infinite too.
+_OLD_INFINITE = {(0x7FFFFFFF, 0xFFFFFFFF), (0x7FFFFFFF, 0x7FFFFFFF)}
 
 
 @dataclass(frozen=True)
@@ -58,7 +55,7 @@ class RequestedQos:
 
     reliability: str
     durability: str
-    warnings: Tuple[str, ...] = ()
+    warnings: tuple[str, ...] = ()
 
 
 def adapt_request_to_offers(topic: str, offers: Sequence[QosOffer]) -> RequestedQos:
@@ -70,7 +67,7 @@ def adapt_request_to_offers(topic: str, offers: Sequence[QosOffer]) -> Requested
     """
     if not offers:
         return RequestedQos(ROSBAG2_DEFAULT.reliability, ROSBAG2_DEFAULT.durability)
-    warnings: List[str] = []
+    warnings: list[str] = []
     reliability = _agreed(
         [offer.reliability for offer in offers], 'reliable', 'best_effort', warnings,
         f'some, but not all, publishers on {topic} offer reliable: recording it best effort '
@@ -82,7 +79,7 @@ def adapt_request_to_offers(topic: str, offers: Sequence[QosOffer]) -> Requested
     return RequestedQos(reliability, durability, tuple(warnings))
 
 
-def _agreed(offered: List[str], strong: str, weak: str, warnings: List[str],
+def _agreed(offered: list[str], strong: str, weak: str, warnings: list[str],
             mixed: str) -> str:
     """Take ``strong`` only if every publisher offers it; warn with ``mixed`` if only some do."""
     if all(value == strong for value in offered):
@@ -96,9 +93,7 @@ def request_is_compatible(requested: RequestedQos, offer: QosOffer) -> bool:
     """Return True if a subscription asking ``requested`` connects to a publisher offering it."""
     if requested.reliability == 'reliable' and offer.reliability == 'best_effort':
         return False
-    if requested.durability == 'transient_local' and offer.durability == 'volatile':
-        return False
-    return True
+    return not (requested.durability == 'transient_local' and offer.durability == 'volatile')
 
 
 def _effectively_same(a: QosOffer, b: QosOffer) -> bool:
@@ -115,7 +110,7 @@ PLAYER_DEPTH_VOLATILE = 100
 PLAYER_DEPTH_LATCHED = 10
 
 
-def adapt_offer_to_recorded_offers(offers: Sequence[QosOffer]) -> Tuple[QosOffer, str]:
+def adapt_offer_to_recorded_offers(offers: Sequence[QosOffer]) -> tuple[QosOffer, str]:
     """
     Choose the profile the player offers for one topic, and a warning ('' if none).
 
@@ -138,94 +133,66 @@ def adapt_offer_to_recorded_offers(offers: Sequence[QosOffer]) -> Tuple[QosOffer
     return replace(first, history='keep_last', depth=depth), warning
 
 
-def _duration_yaml(nanoseconds: int, indent: str) -> List[str]:
-    sec, nsec = divmod(int(nanoseconds), _NS_PER_S)
-    return [f'{indent}  sec: {sec}', f'{indent}  nsec: {nsec}']
+def _qos(offer: QosOffer) -> Qos:
+    def time(ns: int) -> QosTime:
+        return QosTime(*divmod(int(ns), _NS_PER_S))
+    try:
+        return Qos(QosHistory[offer.history.upper()], int(offer.depth),
+                   QosReliability[offer.reliability.upper()],
+                   QosDurability[offer.durability.upper()], time(offer.deadline_ns),
+                   time(offer.lifespan_ns), QosLiveliness[offer.liveliness.upper()],
+                   time(offer.liveliness_lease_duration_ns),
+                   bool(offer.avoid_ros_namespace_conventions))
+    except KeyError as err:
+        raise ValueError(f'{offer}: unknown QoS policy {err}') from None
+
+
+def _offer(qos: Qos) -> QosOffer:
+    def ns(time: QosTime) -> int:
+        total = int(time.sec) * _NS_PER_S + int(time.nsec)
+        if total >= DURATION_INFINITE_NS or (int(time.sec), int(time.nsec)) in _OLD_INFINITE:
+            return DURATION_INFINITE_NS
+        return total
+    return QosOffer(qos.history.name.lower(), int(qos.depth), qos.reliability.name.lower(),
+                    qos.durability.name.lower(), ns(qos.deadline), ns(qos.lifespan),
+                    qos.liveliness.name.lower(), ns(qos.liveliness_lease_duration),
+                    bool(qos.avoid_ros_namespace_conventions))
+
+
+def offers_as_v9(offers: Sequence[QosOffer]) -> list:
+    """Return offers as the list metadata.yaml version 9 holds (``rosbags`` ``dump_qos_v9``)."""
+    return dump_qos_v9([_qos(offer) for offer in offers])
+
+
+#: What an entry lacking a field means (old bags omit some): rosbags needs every field.
+_MISSING = offers_as_v9([QosOffer(depth=0)])[0]
 
 
 def serialize_offers(offers: Sequence[QosOffer]) -> str:
+    """Write offers as the YAML text rosbag2 (metadata version 9) stores; none gives ''."""
+    if not offers:
+        return ''
+    return yaml.safe_dump(offers_as_v9(offers), sort_keys=False,
+                          default_flow_style=False).rstrip('\n')
+
+
+def parse_offers(text) -> list[QosOffer]:
     """
-    Write offers as the YAML text rosbag2 (metadata version 9) stores.
+    Read rosbag2's ``offered_qos_profiles`` (YAML text of any metadata version, or its list).
 
-    An empty list gives ``''``, which rosbag2 reads as "no offers".
+    Raises ValueError naming the field at fault for what is not such a list.
     """
-    lines: List[str] = []
-    for offer in offers:
-        lines.append(f'- history: {offer.history}')
-        lines.append(f'  depth: {int(offer.depth)}')
-        lines.append(f'  reliability: {offer.reliability}')
-        lines.append(f'  durability: {offer.durability}')
-        lines.append('  deadline:')
-        lines.extend(_duration_yaml(offer.deadline_ns, '  '))
-        lines.append('  lifespan:')
-        lines.extend(_duration_yaml(offer.lifespan_ns, '  '))
-        lines.append(f'  liveliness: {offer.liveliness}')
-        lines.append('  liveliness_lease_duration:')
-        lines.extend(_duration_yaml(offer.liveliness_lease_duration_ns, '  '))
-        flag = 'true' if offer.avoid_ros_namespace_conventions else 'false'
-        lines.append(f'  avoid_ros_namespace_conventions: {flag}')
-    return '\n'.join(lines)
-
-
-def _policy(value: Any, codes: Mapping[int, str], field: str) -> str:
-    if isinstance(value, bool):
-        raise ValueError(f'{field}: {value!r} is not a QoS policy')
-    if isinstance(value, int):
-        if value not in codes:
-            raise ValueError(f'{field}: unknown policy code {value}')
-        return codes[value]
-    text = str(value).strip().lower()
-    if text not in codes.values():
-        raise ValueError(f'{field}: unknown policy {value!r}')
-    return text
-
-
-def _duration_ns(value: Any, field: str) -> int:
-    if value is None:
-        return 0
-    if not isinstance(value, Mapping) or 'sec' not in value or 'nsec' not in value:
-        raise ValueError(f'{field}: expected sec and nsec, got {value!r}')
-    total = int(value['sec']) * _NS_PER_S + int(value['nsec'])
-    # Foxy-era "infinite" values (Fast DDS, Cyclone, Connext) mean infinite too.
-    if total >= DURATION_INFINITE_NS or (int(value['sec']), int(value['nsec'])) in (
-            (0x7FFFFFFF, 0xFFFFFFFF), (0x7FFFFFFF, 0x7FFFFFFF)):
-        return DURATION_INFINITE_NS
-    return total
-
-
-def parse_offers(text: str) -> List[QosOffer]:
-    """
-    Read rosbag2's ``offered_qos_profiles`` text (any metadata version) into offers.
-
-    Raises ValueError with the field at fault for text that is not such a list.
-    """
-    if text is None or not str(text).strip():
+    if text is None or (isinstance(text, str) and not text.strip()):
         return []
     data = yaml.safe_load(text) if isinstance(text, str) else text
     if data is None:
         return []
     if not isinstance(data, list):
         raise ValueError(f'offered_qos_profiles: expected a list, got {type(data).__name__}')
-    offers = []
     for index, entry in enumerate(data):
-        where = f'offered_qos_profiles[{index}]'
         if not isinstance(entry, Mapping):
-            raise ValueError(f'{where}: expected a mapping, got {entry!r}')
-        offers.append(QosOffer(
-            history=_policy(entry.get('history', 'keep_last'), _HISTORY_CODES,
-                            where + '.history'),
-            depth=int(entry.get('depth', 0)),
-            reliability=_policy(entry.get('reliability', 'reliable'), _RELIABILITY_CODES,
-                                where + '.reliability'),
-            durability=_policy(entry.get('durability', 'volatile'), _DURABILITY_CODES,
-                               where + '.durability'),
-            deadline_ns=_duration_ns(entry.get('deadline'), where + '.deadline'),
-            lifespan_ns=_duration_ns(entry.get('lifespan'), where + '.lifespan'),
-            liveliness=_policy(entry.get('liveliness', 'system_default'), _LIVELINESS_CODES,
-                               where + '.liveliness'),
-            liveliness_lease_duration_ns=_duration_ns(
-                entry.get('liveliness_lease_duration'), where + '.liveliness_lease_duration'),
-            avoid_ros_namespace_conventions=bool(
-                entry.get('avoid_ros_namespace_conventions', False)),
-        ))
-    return offers
+            raise ValueError(f'offered_qos_profiles[{index}]: expected a mapping, got {entry!r}')
+    try:
+        return [_offer(q) for q in parse_qos([{**_MISSING, **entry} for entry in data])]
+    except (ReaderError, KeyError, TypeError, ValueError) as err:
+        raise ValueError(f'offered_qos_profiles: {type(err).__name__}: {err}') from None

@@ -82,22 +82,17 @@ def _rewrite(source: Path, target: Path) -> int:
                 info = bag_metadata([], [], ros_distro=reader.ros_distro or ROS_DISTRO)
                 out.add_metadata(ROSBAG2_METADATA_NAME,
                                  {'serialized_metadata': dump_metadata_yaml(info, wrap=False)})
-            # the mcap Writer numbers schemas and channels itself: map the old ids to new ones
-            schema_ids = {0: 0}
             for schema in sorted(file.schemas.values(), key=lambda s: s.id):
-                schema_ids[schema.id] = out.add_schema(schema.name, schema.encoding,
-                                                       schema.data)
-            channel_ids = {}
+                out.add_schema(schema.id, schema.name, schema.encoding, schema.data)
             for channel in sorted(file.channels.values(), key=lambda c: c.id):
-                channel_ids[channel.id] = out.add_channel(
-                    schema_ids.get(channel.schema_id, 0), channel.topic,
-                    channel.message_encoding, channel.metadata)
+                out.add_channel(channel.id, channel.schema_id, channel.topic,
+                                channel.message_encoding, channel.metadata)
             for record in file.metadata:
                 out.add_metadata(record.name, record.data)
             out.commit()
             batch = []
             for log_time, _, _, message in reader._iter(None, None, None):
-                batch.append((log_time, message.publish_time, channel_ids[message.channel_id],
+                batch.append((log_time, message.publish_time, message.channel_id,
                               message.sequence, message.data))
                 if len(batch) >= _CHUNK_MESSAGES:
                     out.add_chunk(batch)

@@ -7,32 +7,30 @@ A bag is a directory::
     <bag_dir>/<bag_name>_0.mcap      MCAP, profile ``ros2``, ``ros2msg`` schemas, ``cdr``
     <bag_dir>/<bag_name>_1.mcap      ... one more per :meth:`BagWriter.split`
 
-The MCAP records are written by the ``mcap`` library's :class:`mcap.writer.Writer` (chunks,
-message indexes, summary, footer); this module keeps what a recorder needs on top (see
-``msg_docs/bag_format.md`` for the researcher's view):
+The MCAP records are the ``mcap`` library's (``mcap.records``, serialized by its
+``RecordBuilder``); :class:`McapFileWriter` keeps its own chunk index, serialized as each
+chunk is closed and spilled to a temporary file past 64 kB, so the memory of a recording
+stays flat over hours (the mcap ``Writer`` keeps ~630 bytes a chunk until ``finish``, and
+offers no public way not to). What a recorder needs on top (see ``msg_docs/bag_format.md``):
 
 * **Crash safety.** Messages are kept in memory for at most ``flush_period_s`` (50 ms by
-  default). Every flush sorts them by log time, closes them into one chunk (``Writer.flush``)
-  and hands the bytes to the OS with a single ``write`` (no fsync: a killed process loses
-  nothing the kernel already has). :meth:`BagWriter.write` flushes when the period is due, and
-  the recorder calls :meth:`BagWriter.flush` from a timer so that a quiet topic is not held
-  back. A schema or channel is written in the chunk that holds its first message, so a reader
-  finds it in a file cut anywhere. The price is small chunks (≈ 20 a second): about 5 % extra
-  file size for indexes and no useful compression, which is why chunks are not compressed by
-  default.
+  default). Every flush sorts them by log time, closes them into one chunk and hands the bytes
+  to the OS with a single ``write`` (no fsync: a killed process loses nothing the kernel
+  already has). :meth:`BagWriter.write` flushes when the period is due, and the recorder
+  calls :meth:`BagWriter.flush` from a timer so that a quiet topic is not held back. A schema
+  or channel is written in the chunk that holds its first message, so a reader finds it in a
+  file cut anywhere. The price is small chunks (≈ 20 a second): about 5 % extra file size for
+  indexes and no useful compression, which is why chunks are not compressed.
 * **Ordering.** Within a flush the messages are sorted, so file order is log-time order and
   ``mcap doctor`` has nothing to report. A message whose log time is older than what is
   already on disk is *clamped*: its log time is raised to the newest written log time (its
-  publish time is kept) and :attr:`BagWriter.clamped_count` counts it. An optional
-  ``reorder_window_s`` additionally holds the newest messages back that long, so moderately
-  late messages are sorted in instead of clamped; it adds to the crash-loss bound.
+  publish time is kept) and :attr:`BagWriter.clamped_count` counts it.
 * **Disk full.** Any ``OSError`` while writing becomes :class:`BagWriteError` naming the
   file and offset. The file is cut back to the end of the last complete flush, so everything
   written before stays readable; :meth:`BagWriter.close` then ends it with a footer if there
   is room, and writes metadata.yaml only if every file has one.
 """
 
-from bisect import bisect_right
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 import io
@@ -40,16 +38,20 @@ import logging
 from operator import itemgetter
 from pathlib import Path
 import re
+import struct
 import tempfile
 import threading
 import time
 from typing import Any, BinaryIO
+import zlib
 
 from mcap.data_stream import RecordBuilder
-from mcap.exceptions import UnsupportedCompressionError
-from mcap.records import DataEnd, Footer
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, Message
+from mcap.records import MessageIndex, Metadata, MetadataIndex, Schema, Statistics
+from mcap.records import SummaryOffset
 from mcap.writer import __version__ as _mcap_version
-from mcap.writer import CompressionType, MCAP0_MAGIC, Writer
+from mcap.writer import MCAP0_MAGIC
 import yaml
 
 from .errors import BagWriteError
@@ -61,12 +63,12 @@ from .qos import parse_offers, QosOffer, serialize_offers
 _LOG = logging.getLogger(__name__)
 
 PROFILE = 'ros2'
-LIBRARY = f'periwave_ros.core.bag/0.2.0; mcap-python/{_mcap_version}'
+LIBRARY = f'periwave_ros.core.bag/0.3.0; mcap-python/{_mcap_version}'
 PARAMETER_SNAPSHOT_PREFIX = 'parameters:'
 SNAPSHOT_TIME_KEY = '__time_ns'
 TRIAL_METADATA_NAME = 'trial'
-_COMPRESSION = {'': CompressionType.NONE, 'lz4': CompressionType.LZ4,
-                'zstd': CompressionType.ZSTD}
+#: A flush is due at this many queued bytes even before its period.
+CHUNK_BYTES = 1 << 20
 
 Opener = Callable[[Path], BinaryIO]
 
@@ -148,109 +150,36 @@ class _FileStats:
             self.channel_counts[channel_id] = self.channel_counts.get(channel_id, 0) + n
 
 
-class _Staging:
-    """The stream mcap's Writer writes to: bytes stay here until :meth:`McapFileWriter.commit`."""
-
-    def __init__(self):
-        self.data = bytearray()
-        self.base = 0               # file offset of data[0]
-
-    def write(self, data) -> int:
-        self.data += data
-        return len(data)
-
-    def tell(self) -> int:
-        return self.base + len(self.data)
-
-    def flush(self) -> None:
-        """Do nothing: the bytes reach the OS only in a commit, in one write."""
-
-
-class _PackedChunkIndexes:
-    """
-    Stands in for the mcap Writer's list of ChunkIndex records, serialized as each is added.
-
-    The Writer keeps one ChunkIndex object per chunk until ``finish`` writes them into the
-    summary: about 630 bytes each, and the recorder closes a chunk every 50 ms, so a recording
-    grew by 45 MB an hour whatever its message rate. Serialized, an index takes the ~90 bytes
-    it will take in the file, and beyond the first ``SPILL_BYTES`` (about 40 s of chunks) they
-    wait in a temporary file, not in memory: the recorder's memory stays flat over hours (6 MB
-    an hour otherwise). ``finish`` iterates the list and calls ``write(builder)`` on each item:
-    here one item writes them all.
-    """
-
-    ATTRIBUTE = '_Writer__chunk_indices'   # mcap 1.6.0 (pinned in requirements.txt)
-    SPILL_BYTES = 64 * 1024
-
-    def __init__(self):
-        self._data = tempfile.SpooledTemporaryFile(max_size=self.SPILL_BYTES)
-        self._count = 0
-
-    @classmethod
-    def install(cls, writer: Writer) -> bool:
-        """Replace the Writer's list; return False if this mcap version has none to replace."""
-        if not isinstance(getattr(writer, cls.ATTRIBUTE, None), list):
-            return False
-        setattr(writer, cls.ATTRIBUTE, cls())
-        return True
-
-    def append(self, index) -> None:
-        builder = RecordBuilder()
-        index.write(builder)
-        self._data.write(builder.end())
-        self._count += 1
-
-    def __len__(self) -> int:
-        return self._count
-
-    def __iter__(self):
-        if self._count:
-            yield self
-
-    def write(self, builder: RecordBuilder) -> None:
-        self._data.seek(0)
-        builder.write(self._data.read())
-        self._data.close()
-
-
-def _bare_ending() -> bytes:
-    """DataEnd, a footer that points at no summary, and the closing magic (50 bytes)."""
+def _serialized(*records) -> bytes:
     builder = RecordBuilder()
-    DataEnd(0).write(builder)
-    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(builder)
-    return builder.end() + MCAP0_MAGIC
+    for record in records:
+        record.write(builder)
+    return builder.end()
+
+
+#: DataEnd, a footer that points at no summary, and the closing magic (50 bytes).
+_BARE_ENDING = _serialized(DataEnd(0), Footer(0, 0, 0)) + MCAP0_MAGIC
 
 
 class McapFileWriter:
     """
-    One ``ros2``-profile MCAP file, written by :class:`mcap.writer.Writer`, committed in steps.
+    One ``ros2``-profile MCAP file, written in steps: each :meth:`commit` is one OS write.
 
-    The Writer writes into memory; :meth:`commit` hands what it wrote to the OS in one write,
-    so what was committed is a valid (if unfinished) MCAP prefix. After a write failure the
-    file is cut back to its last commit and the Writer is no longer used: :meth:`finish` then
-    ends the file with a bare footer if there is room. Not thread-safe: :class:`BagWriter`
-    serializes calls.
+    Records are staged in memory; what was committed is a valid (if unfinished) MCAP prefix.
+    After a write failure the file is cut back to its last commit: :meth:`finish` then ends it
+    with a bare footer if there is room. Not thread-safe: :class:`BagWriter` serializes calls.
     """
 
     #: What a write failure means for the caller, added to its message ({count}: the messages
     #: of the file that are readable).
     RECORDING_NOTE = 'recording stopped, the {count} messages written before remain readable'
+    #: Serialized chunk indexes beyond this many bytes wait in a temporary file.
+    SPILL_BYTES = 64 * 1024
 
     def __init__(self, path: str | Path, *, opener: Opener | None = None,
-                 library: str = LIBRARY, compression: str = '', chunk_size: int = 1 << 20,
-                 failure_note: str = RECORDING_NOTE):
+                 library: str = LIBRARY, failure_note: str = RECORDING_NOTE):
         self.path = Path(path)
         self._failure_note = failure_note
-        if compression not in _COMPRESSION:
-            raise BagWriteError(f'unsupported chunk compression {compression!r}', path=path)
-        self._staging = _Staging()
-        try:
-            self._mcap = Writer(self._staging, chunk_size=chunk_size,
-                                compression=_COMPRESSION[compression])
-        except UnsupportedCompressionError as err:
-            raise BagWriteError(f'chunk compression {compression!r}: {err}', path=path) from err
-        #: True if the chunk indexes are kept serialized (flat memory; see _PackedChunkIndexes)
-        self.packed_indexes = _PackedChunkIndexes.install(self._mcap)
         try:
             self._file = opener(self.path) if opener else open(self.path, 'xb', buffering=0)
         except FileExistsError as err:
@@ -259,6 +188,14 @@ class McapFileWriter:
         except OSError as err:
             raise BagWriteError(f'cannot create {self.path}: {err.strerror or err}',
                                 path=self.path) from err
+        self._staged = bytearray(MCAP0_MAGIC + _serialized(Header(PROFILE, library)))
+        self._base = 0                # file offset of _staged[0]
+        self._schemas: dict[int, Schema] = {}
+        self._channels: dict[int, Channel] = {}
+        self._unchunked: list = []    # schemas and channels for the next chunk
+        self._chunk_indexes = tempfile.SpooledTemporaryFile(max_size=self.SPILL_BYTES)
+        self._chunk_count = 0
+        self._metadata_indexes: list[MetadataIndex] = []
         self._uncommitted: list[tuple[int, int, int, dict[int, int]]] = []
         self.stats = _FileStats()
         self.failed: BagWriteError | None = None
@@ -266,51 +203,65 @@ class McapFileWriter:
         #: How :meth:`finish` ended the file: 'summary' (complete), 'footer' (a footer with no
         #: summary after a write failure: every reader accepts it, by scanning) or '' (none).
         self.ending = ''
-        self._mcap.start(PROFILE, library)
 
     @property
     def bytes_written(self) -> int:
         """Bytes of this file that reached the OS."""
-        return self._staging.base
+        return self._base
 
-    def add_schema(self, name: str, encoding: str, data: bytes) -> int:
-        """Register a schema; return its id (1, 2, ... in order)."""
-        return self._mcap.register_schema(name=name, encoding=encoding, data=data)
+    def add_schema(self, schema_id: int, name: str, encoding: str, data: bytes) -> None:
+        """Register a schema (written in the next chunk and in the summary)."""
+        self._schemas[schema_id] = Schema(schema_id, data, encoding, name)
+        self._unchunked.append(self._schemas[schema_id])
 
-    def add_channel(self, schema_id: int, topic: str, message_encoding: str,
-                    metadata: Mapping[str, str]) -> int:
-        """Register a channel; return its id (1, 2, ... in order)."""
-        return self._mcap.register_channel(topic=topic, message_encoding=message_encoding,
-                                           schema_id=schema_id, metadata=dict(metadata))
+    def add_channel(self, channel_id: int, schema_id: int, topic: str, message_encoding: str,
+                    metadata: Mapping[str, str]) -> None:
+        """Register a channel (written in the next chunk and in the summary)."""
+        self._channels[channel_id] = Channel(channel_id, topic, message_encoding,
+                                             dict(metadata), schema_id)
+        self._unchunked.append(self._channels[channel_id])
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
-        self._mcap.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+        record = _serialized(Metadata(name, {str(k): str(v) for k, v in data.items()}))
+        self._metadata_indexes.append(MetadataIndex(self._base + len(self._staged),
+                                                    len(record), name))
+        self._staged += record
 
     def add_chunk(self, messages: Sequence[tuple]) -> None:
-        """
-        Close one chunk of (log_time, publish_time, channel_id, sequence, data, ...), sorted.
-
-        Items may carry more fields after these five (the bag writer's arrival time).
-        """
+        """Close one chunk of (log_time, publish_time, channel_id, sequence, data), sorted."""
         if not messages:
             return
-        add = self._mcap.add_message
-        counts: dict[int, int] = {}
-        for m in messages:
-            add(m[2], m[0], m[4], m[1], m[3] & 0xFFFFFFFF)
-            counts[m[2]] = counts.get(m[2], 0) + 1
-        self._mcap.flush()
-        self._uncommitted.append((len(messages), messages[0][0],
-                                  max(m[0] for m in messages), counts))
+        inner = RecordBuilder()
+        for record in self._unchunked:
+            record.write(inner)
+        self._unchunked.clear()
+        indexes: dict[int, list[tuple[int, int]]] = {}
+        for log_time, publish_time, channel_id, sequence, data in messages:
+            indexes.setdefault(channel_id, []).append((log_time, inner.count))
+            Message(channel_id, log_time, data, publish_time, sequence & 0xFFFFFFFF).write(inner)
+        data = inner.end()
+        start, end = messages[0][0], max(m[0] for m in messages)
+        offset = self._base + len(self._staged)
+        out = RecordBuilder()
+        Chunk('', data, end, start, zlib.crc32(data), len(data)).write(out)
+        length, offsets = out.count, {}
+        for channel_id, records in indexes.items():
+            offsets[channel_id] = offset + out.count
+            MessageIndex(channel_id, records).write(out)
+        self._chunk_indexes.write(_serialized(ChunkIndex(
+            length, offset, '', len(data), end, out.count - length, offsets, start, len(data))))
+        self._chunk_count += 1
+        self._staged += out.end()
+        self._uncommitted.append((len(messages), start, end,
+                                  {c: len(r) for c, r in indexes.items()}))
 
     def commit(self) -> int:
-        """Hand everything written so far to the OS; return the bytes written."""
+        """Hand everything staged so far to the OS; return the bytes written."""
         if self.failed:
             raise self.failed
-        staged = self._staging.data
-        if not staged:
+        if not self._staged:
             return 0
-        data = bytes(staged)  # immutable: a failed write's traceback may still hold a view
+        data = bytes(self._staged)  # immutable: a failed write's traceback may still hold a view
         try:
             view, done = memoryview(data), 0
             while done < len(data):
@@ -318,35 +269,63 @@ class McapFileWriter:
             self._file.flush()
         except OSError as err:
             self._fail(err)
-        size = len(staged)
-        self._staging.base += size
-        staged.clear()
+        self._base += len(data)
+        self._staged.clear()
         for count, start, end, counts in self._uncommitted:
             self.stats.add(count, start, end, counts)
         self._uncommitted.clear()
-        return size
+        return len(data)
 
     def _fail(self, err: OSError) -> None:
         """Cut the file back to the last commit and remember the failure."""
-        reason = err.strerror or str(err)
         note = self._failure_note.format(count=self.stats.message_count)
         error = BagWriteError(
-            f'writing {self.path} failed at byte {self._staging.base}: {reason}'
+            f'writing {self.path} failed at byte {self._base}: {err.strerror or err}'
             + (f'; {note}' if note else ''), path=self.path)
         error.__cause__ = err
         self.failed = error
-        self._staging.data.clear()
+        self._staged.clear()
         self._uncommitted.clear()
         try:
-            self._file.seek(self._staging.base)
-            self._file.truncate(self._staging.base)
+            self._file.seek(self._base)
+            self._file.truncate(self._base)
         except (OSError, ValueError, io.UnsupportedOperation):
             pass
         raise error
 
+    def _summary(self) -> bytes:
+        """DataEnd, the summary (with its offsets), the footer and the closing magic."""
+        data_end = _serialized(DataEnd(0))
+        start = self._base + len(self._staged) + len(data_end)
+        builder, groups = RecordBuilder(), []
+
+        def group(opcode: int, records=(), raw: bytes = b'') -> None:
+            begin = builder.count
+            for record in records:
+                record.write(builder)
+            builder.write(raw)
+            groups.append(SummaryOffset(opcode, start + begin, builder.count - begin))
+        stats = self.stats
+        group(Opcode.SCHEMA, self._schemas.values())
+        group(Opcode.CHANNEL, self._channels.values())
+        group(Opcode.STATISTICS, [Statistics(
+            0, len(self._channels), dict(stats.channel_counts), self._chunk_count,
+            stats.message_count, stats.end_time_ns, stats.start_time_ns,
+            len(self._metadata_indexes), len(self._schemas))])
+        self._chunk_indexes.seek(0)
+        group(Opcode.CHUNK_INDEX, raw=self._chunk_indexes.read())
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        offsets = start + builder.count
+        for offset in groups:
+            offset.write(builder)
+        summary = builder.end()
+        crc = zlib.crc32(struct.pack('<BQQQ', Opcode.FOOTER, 20, start, offsets),
+                         zlib.crc32(summary))
+        return data_end + summary + _serialized(Footer(start, offsets, crc)) + MCAP0_MAGIC
+
     def finish(self) -> None:
         """
-        Write the summary and footer (the Writer's ``finish``) and close the file; never raises.
+        Write the summary and footer and close the file; never raises.
 
         After a write failure it ends the file with a bare footer if that fits; how the file
         ended is in :attr:`ending`, whether it failed in :attr:`failed`.
@@ -358,7 +337,7 @@ class McapFileWriter:
             if self.failed is None:
                 try:
                     self.commit()
-                    self._mcap.finish()
+                    self._staged += self._summary()
                     self.commit()
                     self.ending = 'summary'
                 except BagWriteError:
@@ -366,17 +345,14 @@ class McapFileWriter:
             else:
                 self._end_after_failure()
         finally:
-            try:
-                self._file.close()
-            except OSError:
-                pass
+            self.abandon()
 
     def _end_after_failure(self) -> None:
-        # The Writer's indexes now point past the cut: a summary cannot be trusted. A bare
-        # footer still makes the file one that rosbags and the mcap library read, by scanning.
+        # The indexes now point past the cut: a summary cannot be trusted. A bare footer
+        # still makes the file one that rosbags and the mcap library read, by scanning.
         self.failed, failure = None, self.failed
         try:
-            self._staging.data[:] = _bare_ending()
+            self._staged[:] = _BARE_ENDING
             self.commit()
             self.ending = 'footer'
         except BagWriteError:
@@ -387,6 +363,7 @@ class McapFileWriter:
     def abandon(self) -> None:
         """Close the file without a summary (what a crash leaves, for tests and repair)."""
         self.finished = True
+        self._chunk_indexes.close()
         try:
             self._file.close()
         except OSError:
@@ -409,11 +386,6 @@ class _Topic:
 _VALID_NAME = re.compile(r'^[A-Za-z0-9_.\-]+$')
 
 
-def _same_id(given: int, expected: int) -> None:
-    if given != expected:  # the mcap Writer numbers in order; a change there must not pass
-        raise BagWriteError(f'the mcap Writer gave id {given}, expected {expected}')
-
-
 class BagWriter:
     """
     Record raw CDR messages into a rosbag2-layout MCAP bag directory.
@@ -427,9 +399,7 @@ class BagWriter:
     """
 
     def __init__(self, bag_dir: str | Path, *, bag_name: str | None = None,
-                 flush_period_s: float = 0.05, chunk_span_s: float | None = None,
-                 chunk_size_bytes: int = 1 << 20, reorder_window_s: float = 0.0,
-                 compression: str = '', ros_distro: str = ROS_DISTRO,
+                 flush_period_s: float = 0.05, ros_distro: str = ROS_DISTRO,
                  opener: Opener | None = None):
         self._dir = Path(bag_dir)
         self._name = bag_name or self._dir.name
@@ -438,22 +408,14 @@ class BagWriter:
                                 path=self._dir)
         if flush_period_s <= 0:
             raise BagWriteError(f'flush_period_s must be > 0, got {flush_period_s}')
-        if reorder_window_s < 0:
-            raise BagWriteError(f'reorder_window_s must be >= 0, got {reorder_window_s}')
         self._flush_period = float(flush_period_s)
-        self._span_ns = None if chunk_span_s is None else int(chunk_span_s * 1e9)
-        self._chunk_bytes = int(chunk_size_bytes)
-        self._window_s = float(reorder_window_s)
-        self._window_ns = int(reorder_window_s * 1e9)
-        self._compression = compression
         self._ros_distro = ros_distro
         self._opener = opener
         self._lock = threading.RLock()
         self._topics: dict[str, _Topic] = {}
         self._schemas: dict[str, tuple[int, str, bytes]] = {}
-        self._pending: list[tuple[int, int, int, int, bytes, float]] = []
+        self._pending: list[tuple[int, int, int, int, bytes]] = []
         self._pending_bytes = 0
-        self._pending_min = 0
         self._floor = 0             # newest log time written to a chunk
         self._next_flush = time.monotonic() + self._flush_period
         self._files: list[FileSummary] = []
@@ -521,21 +483,18 @@ class BagWriter:
                                 f'{err.strerror or err}', path=self._dir) from err
 
     def _open_file(self, index: int) -> McapFileWriter:
-        writer = McapFileWriter(self._dir / f'{self._name}_{index}.mcap', opener=self._opener,
-                                compression=self._compression, chunk_size=self._chunk_bytes)
+        writer = McapFileWriter(self._dir / f'{self._name}_{index}.mcap', opener=self._opener)
         # An early rosbag2 record tells rosbag2's reader the metadata version (9), so it parses
         # our string QoS policies even before close() writes the final one.
         info = bag_metadata([], [], ros_distro=self._ros_distro)
         writer.add_metadata(ROSBAG2_METADATA_NAME,
                             {'serialized_metadata': dump_metadata_yaml(info, wrap=False)})
-        # The Writer numbers schemas and channels 1, 2, ... in order: registered again in the
-        # same order, every file of the bag has the same ids.
-        for schema_id, (encoding, name, data) in sorted(
-                (v[0], (v[1], k, v[2])) for k, v in self._schemas.items()):
-            _same_id(writer.add_schema(name, encoding, data), schema_id)
+        # every file of the bag has the same schema and channel ids
+        for name, (schema_id, encoding, data) in self._schemas.items():
+            writer.add_schema(schema_id, name, encoding, data)
         for topic in self._topics.values():
-            _same_id(writer.add_channel(topic.schema_id, topic.name, 'cdr',
-                                        self._channel_metadata(topic)), topic.channel_id)
+            writer.add_channel(topic.channel_id, topic.schema_id, topic.name, 'cdr',
+                               self._channel_metadata(topic))
         try:
             writer.commit()
         except BagWriteError:
@@ -598,13 +557,13 @@ class BagWriter:
                         encoding, definition = 'ros2msg', ''
                 schema = (len(self._schemas) + 1, encoding, definition.encode('utf-8'))
                 self._schemas[type_name] = schema
-                _same_id(self._file.add_schema(type_name, schema[1], schema[2]), schema[0])
+                self._file.add_schema(schema[0], type_name, schema[1], schema[2])
             info = _Topic(channel_id=len(self._topics) + 1, name=topic, type_name=type_name,
                           schema_id=schema[0], qos=offered_qos_profiles,
                           type_hash=type_description_hash)
             self._topics[topic] = info
-            _same_id(self._file.add_channel(info.schema_id, topic, 'cdr',
-                                            self._channel_metadata(info)), info.channel_id)
+            self._file.add_channel(info.channel_id, info.schema_id, topic, 'cdr',
+                                   self._channel_metadata(info))
             return info.channel_id
 
     def write(self, topic: str, data: bytes, log_time_ns: int,
@@ -632,20 +591,14 @@ class BagWriter:
                 raise BagWriteError(f'topic {topic} was not added to bag {self._dir}',
                                     path=self._dir)
             append = self._pending.append
-            was_empty = not self._pending
             floor, channel_id, sequence = self._floor, info.channel_id, info.sequence
-            lowest = highest = None
             size = clamped = 0
             for data, log_ns, publish_ns in messages:
                 if log_ns < floor:
                     log_ns = floor
                     clamped += 1
-                if lowest is None or log_ns < lowest:
-                    lowest = log_ns
-                if highest is None or log_ns > highest:
-                    highest = log_ns
                 append((log_ns, log_ns if publish_ns is None else publish_ns, channel_id,
-                        sequence, data if type(data) is bytes else bytes(data), now))
+                        sequence, data if type(data) is bytes else bytes(data)))
                 sequence += 1
                 size += len(data) + 31
             count = sequence - info.sequence
@@ -655,11 +608,7 @@ class BagWriter:
             self.clamped_count += clamped
             self._message_count += count
             self._pending_bytes += size
-            if was_empty or lowest < self._pending_min:
-                self._pending_min = lowest
-            if (now >= self._next_flush or self._pending_bytes >= self._chunk_bytes or (
-                    self._span_ns is not None
-                    and highest - self._pending_min >= self._span_ns)):
+            if now >= self._next_flush or self._pending_bytes >= CHUNK_BYTES:
                 self._flush_locked(now)
 
     def write_metadata(self, name: str, data: Mapping[str, str]) -> None:
@@ -671,7 +620,7 @@ class BagWriter:
         """
         with self._lock:
             self._check_open()
-            self._flush_locked(time.monotonic(), everything=True)
+            self._flush_locked(time.monotonic())
             clean = {str(k): str(v) for k, v in data.items()}
             self._file.add_metadata(name, clean)
             if name == TRIAL_METADATA_NAME:
@@ -684,29 +633,15 @@ class BagWriter:
             if self._closed:
                 return
             self._check_open()
-            self._flush_locked(time.monotonic(), everything=self._window_s == 0)
+            self._flush_locked(time.monotonic())
 
-    def _flush_locked(self, now: float, *, everything: bool = False) -> None:
+    def _flush_locked(self, now: float) -> None:
         self._next_flush = now + self._flush_period
         if self._pending:
-            pending = self._pending
-            pending.sort(key=itemgetter(0))
-            if everything or not self._window_s:
-                ready, rest = pending, []
-            else:
-                newest = pending[-1][0]
-                cutoff = newest - self._window_ns
-                old_arrivals = [m[0] for m in pending if m[5] <= now - self._window_s]
-                if old_arrivals:
-                    cutoff = max(cutoff, max(old_arrivals))
-                split_at = bisect_right([m[0] for m in pending], cutoff)
-                ready, rest = pending[:split_at], pending[split_at:]
-            self._pending = rest
-            self._pending_bytes = sum(len(m[4]) + 31 for m in rest)
-            self._pending_min = rest[0][0] if rest else 0
-            if ready:
-                self._file.add_chunk(ready)
-                self._floor = max(self._floor, ready[-1][0])
+            ready, self._pending, self._pending_bytes = self._pending, [], 0
+            ready.sort(key=itemgetter(0))
+            self._file.add_chunk(ready)
+            self._floor = max(self._floor, ready[-1][0])
         self._file.commit()
 
     def split(self) -> Path:
@@ -721,7 +656,7 @@ class BagWriter:
         file = self._file
         if file.failed is None:
             try:
-                self._flush_locked(time.monotonic(), everything=True)
+                self._flush_locked(time.monotonic())
             except BagWriteError:
                 pass
         stats = file.stats
