@@ -24,6 +24,8 @@ METADATA_VERSION = 9
 ROS_DISTRO = 'jazzy'
 #: Name of the MCAP Metadata record that carries the same information inside each file.
 ROSBAG2_METADATA_NAME = 'rosbag2'
+#: Name of the Metadata record of per-trial metadata (also metadata.yaml's ``custom_data``).
+TRIAL_METADATA_NAME = 'trial'
 
 Opener = Callable[[Path], BinaryIO]
 

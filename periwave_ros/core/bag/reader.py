@@ -15,25 +15,25 @@ the file, so no ROS installation is needed.
 """
 
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
 import heapq
+import os
 from pathlib import Path
 import re
 import struct
 from typing import Any, NamedTuple
 
 from mcap.exceptions import EndOfFile, McapError
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk, CRCValidationError, StreamReader
 from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
+from rosbags.rosbag2.metadata import Metadata as BagInformation
 import yaml
 
 from .errors import BagError, BagFormatError
-from .metadata import METADATA_FILE, read_metadata_yaml
-
-_OP_HEADER, _OP_FOOTER, _OP_CHUNK = 0x01, 0x02, 0x06
-_REC_HEAD = struct.Struct('<BQ')
+from .metadata import bag_metadata, FileSummary, METADATA_FILE, read_metadata_yaml
+from .metadata import ROS_DISTRO, TopicSummary, TRIAL_METADATA_NAME
 _TIME_MAX = (1 << 64) - 1
 #: The truncation reason of a 0-byte file: the recorder created it and never wrote to it.
 EMPTY_FILE_REASON = 'the file is empty (0 bytes): nothing was ever written to it'
@@ -89,78 +89,59 @@ class _Source(NamedTuple):
     end_time: int
 
 
-@dataclass
 class _McapFile:
     """Index of one MCAP file: schemas, channels, message sources, metadata, counts, cut."""
 
-    path: Path
-    size: int = 0
-    profile: str = ''
-    library: str = ''
-    schemas: dict[int, Schema] = field(default_factory=dict)
-    channels: dict[int, Channel] = field(default_factory=dict)
-    sources: list[_Source] = field(default_factory=list)
-    metadata: list[MetadataRecord] = field(default_factory=list)
-    channel_counts: dict[int, int] = field(default_factory=dict)
-    message_count: int = 0
-    start_time: int | None = None
-    end_time: int | None = None
-    truncation: Truncation | None = None
-    has_summary: bool = False
-    _handle: Any = None
-
-    # -- opening
-    def load(self) -> None:
+    def __init__(self, path: Path):
+        self.path, self.size, self.profile, self.library = path, 0, '', ''
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.sources: list[_Source] = []
+        self.metadata: list[MetadataRecord] = []
+        self.channel_counts: dict[int, int] = {}
+        self.message_count = 0
+        self.start_time: int | None = None
+        self.end_time: int | None = None
+        self.truncation: Truncation | None = None
+        self.has_summary = False
         try:
             self._handle = open(self.path, 'rb')
         except OSError as err:
             raise BagError(f'cannot open {self.path}: {err.strerror or err}') from err
         try:
-            self._index()
+            self.size = os.fstat(self._handle.fileno()).st_size
+            head = self._read(0, 8)
+            if head == MCAP_MAGIC:
+                if not self._read_summary():
+                    self._scan()
+            elif not head:
+                self._truncate(0, EMPTY_FILE_REASON)
+            elif len(head) < 8 and MCAP_MAGIC.startswith(head):
+                self._truncate(0, 'file ends inside the MCAP magic')
+            else:
+                raise BagFormatError(self.path, 0, 'not an MCAP file (bad magic bytes)')
         except BaseException:
             self.close()
             raise
 
     def close(self) -> None:
-        if self._handle is not None:
-            self._handle.close()
-            self._handle = None
+        self._handle.close()
 
     def _read(self, offset: int, size: int) -> bytes:
         self._handle.seek(offset)
         return self._handle.read(size)
 
-    def _index(self) -> None:
-        self._handle.seek(0, 2)
-        self.size = self._handle.tell()
-        head = self._read(0, 8)
-        if head != MCAP_MAGIC:
-            if not head:
-                self._truncate(0, EMPTY_FILE_REASON)
-                return
-            if len(head) < 8 and MCAP_MAGIC.startswith(head):
-                self._truncate(0, 'file ends inside the MCAP magic')
-                return
-            raise BagFormatError(self.path, 0, 'not an MCAP file (bad magic bytes)')
-        if not self._read_summary():
-            self._scan()
+    def _records(self, offset: int) -> Iterator:
+        """Return the mcap library's StreamReader over the records from ``offset`` on."""
+        self._handle.seek(offset)
+        return StreamReader(self._handle, skip_magic=True, emit_chunks=True,
+                            record_size_limit=None).records
 
     def record_at(self, offset: int, expect: tuple = ()):
-        """
-        Parse the one record at ``offset`` with the mcap library; errors name the offset.
-
-        ``expect``: the record types allowed there (any if empty).
-        """
-        head = self._read(offset, 9)
-        if len(head) < 9:
-            raise BagFormatError(self.path, offset, 'record is cut off')
-        if not 0 < head[0] < 0x10:  # the mcap library would skip it and read the next one
-            raise BagFormatError(self.path, offset, f'unknown record opcode 0x{head[0]:02x}')
-        self._handle.seek(offset)
+        """Parse the one record at ``offset`` (of the types ``expect``); errors name it."""
         try:
-            record = next(StreamReader(self._handle, skip_magic=True, emit_chunks=True,
-                                       record_size_limit=None).records)
-        except EndOfFile:
+            record = next(self._records(offset))
+        except (EndOfFile, StopIteration):
             raise BagFormatError(self.path, offset, 'record is cut off') from None
         except _PARSE_ERRORS as err:
             raise BagFormatError(self.path, offset, f'malformed record: {err}') from None
@@ -171,14 +152,12 @@ class _McapFile:
 
     def _read_summary(self) -> bool:
         """Use the summary if it is there and complete; False means walk the file instead."""
-        tail = self._read(self.size - 8, 8) if self.size >= 8 + 9 + 37 else b''
-        if tail != MCAP_MAGIC:
+        if self.size < 8 + 9 + 37 or self._read(self.size - 8, 8) != MCAP_MAGIC:
             return False
         self._handle.seek(0)
         try:
             reader = make_reader(self._handle)
-            summary = reader.get_summary()
-            header = reader.get_header()
+            summary, header = reader.get_summary(), reader.get_header()
         except _PARSE_ERRORS + (EndOfFile,):
             return False   # a footer that is no footer, or a cut summary: walk instead
         if summary is None or summary.statistics is None:
@@ -187,8 +166,7 @@ class _McapFile:
         if stats.message_count and stats.chunk_count != len(summary.chunk_indexes):
             return False   # messages outside chunks or an incomplete index: walk instead
         self.profile, self.library = header.profile, header.library
-        self.schemas = dict(summary.schemas)
-        self.channels = dict(summary.channels)
+        self.schemas, self.channels = dict(summary.schemas), dict(summary.channels)
         for index in summary.chunk_indexes:
             if index.chunk_start_offset + index.chunk_length > self.size:
                 raise BagFormatError(self.path, index.chunk_start_offset,
@@ -196,7 +174,7 @@ class _McapFile:
             self.sources.append(_Source(index.chunk_start_offset, index.message_start_time,
                                         index.message_end_time))
         for index in summary.metadata_indexes:
-            self._add_metadata(self.record_at(index.offset, (Metadata,)), index.offset)
+            self._take(self.record_at(index.offset, (Metadata,)), index.offset)
         self.message_count = stats.message_count
         self.channel_counts = dict(stats.channel_message_counts)
         if stats.message_count:
@@ -205,90 +183,91 @@ class _McapFile:
         return True
 
     def _scan(self) -> None:
-        """Walk the records from the start; stop at the first incomplete one."""
-        pos, size, first = 8, self.size, True
-        while pos < size:
+        """
+        Walk the records with the mcap library's StreamReader up to the first incomplete one.
+
+        Each record's opcode and length are looked at first: an unknown opcode is an error,
+        a record that runs past the end of the file is where the file was cut.
+        """
+        records, pos = self._records(8), 8
+        while True:
             head = self._read(pos, 9)
+            if not head:
+                return self._truncate(pos, 'file ends after the MCAP magic' if pos == 8
+                                      else 'file ends without a footer')
             if len(head) < 9:
-                self._truncate(pos, 'file ends inside a record header')
-                return
-            op, length = _REC_HEAD.unpack(head)
-            if op == 0 and self._zeros_from(pos):
-                self._truncate(pos, 'file ends in zero bytes (never written)')
-                return
+                return self._truncate(pos, 'file ends inside a record header')
+            op, end = head[0], pos + 9 + int.from_bytes(head[1:], 'little')
+            if op == 0 and self._zeros(pos):
+                return self._truncate(pos, 'file ends in zero bytes (never written)')
             if op == 0 or 0x10 <= op < 0x80:
                 raise BagFormatError(self.path, pos, f'unknown record opcode 0x{op:02x}')
-            end = pos + 9 + length
-            if end > size:
-                self._truncate(pos, f'record 0x{op:02x} of {length} bytes is cut off')
-                return
-            if first and op != _OP_HEADER:
-                raise BagFormatError(self.path, pos, 'first record is not an MCAP header')
+            if end > self.size:
+                return self._truncate(pos, f'record 0x{op:02x} of {end - pos - 9} bytes is '
+                                      'cut off')
+            if (pos == 8) != (op == Opcode.HEADER):
+                raise BagFormatError(self.path, pos, 'second MCAP header' if pos > 8
+                                     else 'first record is not an MCAP header')
             if op < 0x80:     # 0x80 and up: records of other writers' own, skipped
-                record = self.record_at(pos)
+                self._handle.seek(pos)
+                try:
+                    record = next(records)
+                except (EndOfFile, *_PARSE_ERRORS) as err:
+                    raise BagFormatError(self.path, pos, f'malformed record: {err!r}') from None
                 if isinstance(record, Footer):
                     tail = self._read(end, 8)
                     if tail == MCAP_MAGIC:
-                        return
+                        return None
                     if len(tail) < 8 and MCAP_MAGIC.startswith(tail):
-                        self._truncate(end, 'file ends inside the closing magic')
-                        return
+                        return self._truncate(end, 'file ends inside the closing magic')
                     raise BagFormatError(self.path, end,
                                          'footer is not followed by the MCAP magic')
-                self._take(record, pos, first)
-            first = False
+                self._take(record, pos)
             pos = end
-        self._truncate(pos, 'file ends after the MCAP magic' if first
-                       else 'file ends without a footer')
 
-    def _take(self, record, pos: int, first: bool) -> None:
-        if isinstance(record, Header):
-            if not first:
-                raise BagFormatError(self.path, pos, 'second MCAP header')
-            self.profile, self.library = record.profile, record.library
-        elif isinstance(record, Chunk):
-            for inner in self.chunk_records(record, pos):
-                if isinstance(inner, Message):
-                    if not record.message_start_time <= inner.log_time <= \
-                            record.message_end_time:
-                        raise BagFormatError(self.path, pos,
-                                             "message log time outside its chunk's time range")
-                    self._count(inner, pos)
-                else:
-                    self._add_definition(inner, pos)
-            self.sources.append(_Source(pos, record.message_start_time,
-                                        record.message_end_time))
-        elif isinstance(record, Message):
-            self._count(record, pos)
-            self.sources.append(_Source(pos, record.log_time, record.log_time))
-        elif isinstance(record, Metadata):
-            self._add_metadata(record, pos)
-        else:
-            self._add_definition(record, pos)
-
-    def _zeros_from(self, pos: int) -> bool:
+    def _zeros(self, pos: int) -> bool:
         self._handle.seek(pos)
-        while True:
-            block = self._handle.read(1 << 16)
-            if not block:
-                return True
+        while block := self._handle.read(1 << 16):
             if block.strip(b'\x00'):
                 return False
+        return True
 
     def _truncate(self, offset: int, reason: str) -> None:
         self.truncation = Truncation(self.path, offset, self.size, reason)
 
-    def _count(self, message: Message, offset: int) -> None:
-        if message.channel_id not in self.channels:
-            raise BagFormatError(self.path, offset, f'message on channel {message.channel_id} '
-                                 'before its channel record')
-        self.message_count += 1
-        channel_id, log_time = message.channel_id, message.log_time
-        self.channel_counts[channel_id] = self.channel_counts.get(channel_id, 0) + 1
-        if self.start_time is None or log_time < self.start_time:
-            self.start_time = log_time
-        if self.end_time is None or log_time > self.end_time:
-            self.end_time = log_time
+    def _take(self, record, pos: int) -> None:
+        """Add one record found at ``pos`` to the index."""
+        if isinstance(record, Header):
+            self.profile, self.library = record.profile, record.library
+        elif isinstance(record, Chunk):
+            for inner in self.chunk_records(record, pos):
+                if isinstance(inner, Message) and not (
+                        record.message_start_time <= inner.log_time <= record.message_end_time):
+                    raise BagFormatError(self.path, pos,
+                                         "message log time outside its chunk's time range")
+                self._take(inner, pos)
+            self.sources.append(_Source(pos, record.message_start_time,
+                                        record.message_end_time))
+        elif isinstance(record, Message):
+            if record.channel_id not in self.channels:
+                raise BagFormatError(self.path, pos, f'message on channel {record.channel_id} '
+                                     'before its channel record')
+            self.message_count += 1
+            channel_id, log_time = record.channel_id, record.log_time
+            self.channel_counts[channel_id] = self.channel_counts.get(channel_id, 0) + 1
+            self.start_time = log_time if self.start_time is None else \
+                min(self.start_time, log_time)
+            self.end_time = log_time if self.end_time is None else max(self.end_time, log_time)
+        elif isinstance(record, Metadata):
+            self.metadata.append(MetadataRecord(record.name, dict(record.metadata), self.path,
+                                                pos))
+        elif isinstance(record, Schema):
+            self.schemas[record.id] = record
+        elif isinstance(record, Channel):
+            if record.schema_id and record.schema_id not in self.schemas:
+                raise BagFormatError(self.path, pos, f'channel {record.topic} refers to '
+                                     f'unknown schema {record.schema_id}')
+            self.channels[record.id] = record
 
     def chunk_records(self, chunk: Chunk, offset: int) -> list:
         """Return the records of a chunk (decompressed, CRC checked); errors name the chunk."""
@@ -303,20 +282,6 @@ class _McapFile:
             raise BagFormatError(self.path, offset,
                                  f'chunk does not decompress or parse: {err}') from None
 
-    def _add_definition(self, record, offset: int) -> None:
-        if isinstance(record, Schema):
-            self.schemas[record.id] = record
-        elif isinstance(record, Channel):
-            if record.schema_id and record.schema_id not in self.schemas:
-                raise BagFormatError(self.path, offset, f'channel {record.topic} refers to '
-                                     f'unknown schema {record.schema_id}')
-            self.channels[record.id] = record
-
-    def _add_metadata(self, record: Metadata, offset: int) -> None:
-        self.metadata.append(MetadataRecord(record.name, dict(record.metadata), self.path,
-                                            offset))
-
-    # -- messages
     def messages_of(self, source: _Source, channel_ids: set[int] | None, start: int,
                     stop: int) -> Iterator[tuple[int, int, Message]]:
         """Yield (log_time, offset, message) of one source within [start, stop)."""
@@ -324,11 +289,8 @@ class _McapFile:
         inner = (self.chunk_records(record, source.offset) if isinstance(record, Chunk)
                  else [record])
         for index, message in enumerate(inner):
-            if not isinstance(message, Message):
-                continue
-            if channel_ids is not None and message.channel_id not in channel_ids:
-                continue
-            if start <= message.log_time < stop:
+            if isinstance(message, Message) and start <= message.log_time < stop and (
+                    channel_ids is None or message.channel_id in channel_ids):
                 yield message.log_time, source.offset + index, message
 
 
@@ -355,6 +317,25 @@ def _int_or_none(value) -> int | None:
         return None
 
 
+def _differences(where: str, stated: dict[str, Any], actual: dict[str, Any]) -> list[str]:
+    """Where the message count, duration and starting time of ``stated`` are not ``actual``."""
+    out = []
+    for key, inner in (('message_count', ''), ('duration', 'nanoseconds'),
+                       ('starting_time', 'nanoseconds_since_epoch')):
+        value = stated.get(key)
+        number = _int_or_none(value.get(inner) if inner and isinstance(value, dict) else
+                              None if inner else value)
+        real = actual[key][inner] if inner else actual[key]
+        if number == real:
+            continue
+        if not inner:
+            out.append(f'{where}{key} is {value!r}, the files hold {real}')
+        else:
+            shown = f'{number / 1e9:.9f} s' if number is not None else repr(value)
+            out.append(f'{where}{key} is {shown}, the files hold {real / 1e9:.9f} s')
+    return out
+
+
 class BagReader:
     """Reader of a bag directory or a single .mcap file. Use :func:`open_bag`."""
 
@@ -376,10 +357,10 @@ class BagReader:
             paths = [self.path]
         else:
             raise BagError(f'{self.path} does not exist')
-        self._files = [_McapFile(p) for p in paths]
+        self._files: list[_McapFile] = []
         try:
-            for file in self._files:
-                file.load()
+            for p in paths:
+                self._files.append(_McapFile(p))
         except BaseException:
             self.close()
             raise
@@ -429,13 +410,28 @@ class BagReader:
     def message_count(self) -> int:
         return sum(f.message_count for f in self._files)
 
+    def information(self) -> BagInformation:
+        """Return the bag information the files hold (what repair writes to metadata.yaml)."""
+        files = [FileSummary(f.path.name, f.start_time or 0, f.end_time or 0, f.message_count)
+                 for f in self._files]
+        topics = [TopicSummary(t.name, t.type_name, t.offered_qos_profiles,
+                               t.type_description_hash, t.serialization_format, t.message_count)
+                  for t in self.topics().values()]
+        custom: dict[str, str] = {}
+        for record in self.metadata_records():
+            if record.name == TRIAL_METADATA_NAME:
+                custom.update(record.data)
+        return bag_metadata(files, topics, custom_data=custom,
+                            ros_distro=self.ros_distro or ROS_DISTRO)
+
     def metadata_problems(self) -> list[str]:
         """
         Where metadata.yaml disagrees with the .mcap files (empty if it agrees or is absent).
 
         Checked: the storage id, that every listed file exists and every file is listed, and
-        (for complete files) the message counts of the bag, of each file and of each topic.
-        The files are the truth: every reader of this package reports what they hold.
+        (for complete files) the message counts, durations and starting times of the bag and
+        of each file, and each topic's count. The files are the truth: every reader of this
+        package reports what they hold.
         """
         if self.metadata_yaml_error:
             return [f'{METADATA_FILE} is not rosbag2 bag information '
@@ -447,7 +443,7 @@ class BagReader:
         storage = info.get('storage_identifier')
         if storage != 'mcap':
             problems.append(f'storage_identifier is {storage!r}, but the files are MCAP')
-        names = {f.path.name: f for f in self._files}
+        names = {f.path.name for f in self._files}
         listed = [Path(name).name for name in self._listed]
         problems += [f'it lists {name}, which does not exist' for name in listed
                      if name not in names]
@@ -455,27 +451,19 @@ class BagReader:
                      if name not in listed]
         if self.truncations or not all(f.has_summary for f in self._files):
             return problems  # the counts of a cut file are not final: repair rewrites both
-        return problems + self._count_problems(info, names)
-
-    def _count_problems(self, info: dict[str, Any], names: dict[str, _McapFile]) -> list[str]:
-        problems = self._time_problems(info, names)
-        if _int_or_none(info.get('message_count')) != self.message_count:
-            problems.append(f'message_count is {info.get("message_count")!r}, the files hold '
-                            f'{self.message_count}')
-        for entry in info.get('files') or []:
-            file = names.get(Path(str(entry.get('path', ''))).name) \
-                if isinstance(entry, dict) else None
-            if file is not None and _int_or_none(entry.get('message_count')) != \
-                    file.message_count:
-                problems.append(f'{file.path.name}: message_count is '
-                                f'{entry.get("message_count")!r}, the file holds '
-                                f'{file.message_count}')
+        actual = self.information()
+        problems += _differences('', info, actual)
+        stated = {Path(str(e.get('path', ''))).name: e for e in info.get('files') or []
+                  if isinstance(e, dict)}
+        for entry in actual['files']:
+            if entry['path'] in stated:
+                problems += _differences(f'{entry["path"]}: ', stated[entry['path']], entry)
         topics = self.topics()
         described = {}
         for entry in info.get('topics_with_message_count') or []:
             try:
                 described[str(entry['topic_metadata']['name'])] = entry.get('message_count')
-            except (KeyError, TypeError):
+            except (KeyError, TypeError, AttributeError):
                 problems.append(f'a topic entry is malformed: {entry!r}')
         for name, count in described.items():
             if name not in topics:
@@ -483,32 +471,8 @@ class BagReader:
             elif _int_or_none(count) != topics[name].message_count:
                 problems.append(f'{name}: message_count is {count!r}, the files hold '
                                 f'{topics[name].message_count}')
-        problems += [f'topic {name} is not listed' for name in topics if name not in described]
-        return problems
-
-    def _time_problems(self, info: dict[str, Any], names: dict[str, _McapFile]) -> list[str]:
-        """Where ``duration`` and ``starting_time`` (of the bag, of each file) disagree."""
-        problems = []
-
-        def compare(where: str, entry: dict[str, Any], start: int | None, end: int | None):
-            if start is None:  # no message: rosbag2 writes 0 for both
-                start = end = 0
-            for key, inner, actual in (('duration', 'nanoseconds', end - start),
-                                       ('starting_time', 'nanoseconds_since_epoch', start)):
-                value = entry.get(key)
-                stated = _int_or_none(value.get(inner)) if isinstance(value, dict) else None
-                if stated != actual:
-                    shown = f'{stated / 1e9:.9f} s' if stated is not None else repr(value)
-                    problems.append(f'{where}{key} is {shown}, the files hold '
-                                    f'{actual / 1e9:.9f} s')
-
-        compare('', info, self.start_time_ns, self.end_time_ns)
-        for entry in info.get('files') or []:
-            file = names.get(Path(str(entry.get('path', ''))).name) \
-                if isinstance(entry, dict) else None
-            if file is not None:
-                compare(f'{file.path.name}: ', entry, file.start_time, file.end_time)
-        return problems
+        return problems + [f'topic {name} is not listed' for name in topics
+                           if name not in described]
 
     @property
     def start_time_ns(self) -> int | None:

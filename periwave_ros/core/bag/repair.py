@@ -15,10 +15,10 @@ import os
 from pathlib import Path
 
 from .errors import BagError, BagWriteError
-from .metadata import bag_metadata, dump_metadata_yaml, FileSummary, METADATA_FILE
-from .metadata import ROS_DISTRO, ROSBAG2_METADATA_NAME, TopicSummary, write_metadata_yaml
+from .metadata import bag_metadata, dump_metadata_yaml, ROS_DISTRO, ROSBAG2_METADATA_NAME
+from .metadata import write_metadata_yaml
 from .reader import open_bag
-from .writer import McapFileWriter, TRIAL_METADATA_NAME
+from .writer import McapFileWriter
 
 _CHUNK_MESSAGES = 2000
 
@@ -176,36 +176,6 @@ def repair_bag(bag_dir: str | Path, *, keep_original: bool = False) -> RepairRep
 
 def regenerate_metadata(bag_dir: str | Path) -> Path:
     """Write metadata.yaml from the .mcap files of ``bag_dir`` (which must be complete)."""
-    bag_dir = Path(bag_dir)
-    files: list[FileSummary] = []
-    topics: dict[str, TopicSummary] = {}
-    custom: dict[str, str] = {}
-    distro = ROS_DISTRO
-    meta = bag_dir / METADATA_FILE
-    paths = sorted(bag_dir.glob('*.mcap'), key=_file_order)
-    for path in paths:
-        with open_bag(path) as reader:
-            files.append(FileSummary(path.name, reader.start_time_ns or 0,
-                                     reader.end_time_ns or 0, reader.message_count))
-            for name, info in reader.topics().items():
-                known = topics.get(name)
-                if known is None:
-                    topics[name] = TopicSummary(
-                        name, info.type_name, info.offered_qos_profiles,
-                        info.type_description_hash, info.serialization_format,
-                        info.message_count)
-                else:
-                    known.message_count += info.message_count
-            for record in reader.metadata_records():
-                if record.name == TRIAL_METADATA_NAME:
-                    custom.update(record.data)
-            distro = reader.ros_distro or distro
-    information = bag_metadata(files, list(topics.values()), custom_data=custom,
-                               ros_distro=distro)
-    return write_metadata_yaml(bag_dir, information) if paths else meta
-
-
-def _file_order(path: Path):
-    stem = path.stem
-    head, _, tail = stem.rpartition('_')
-    return (head, int(tail)) if tail.isdigit() else (stem, -1)
+    with open_bag(bag_dir) as reader:
+        information = reader.information()
+    return write_metadata_yaml(bag_dir, information)

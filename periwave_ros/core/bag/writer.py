@@ -56,7 +56,8 @@ import yaml
 
 from .errors import BagWriteError
 from .metadata import bag_metadata, dump_metadata_yaml, FileSummary, METADATA_FILE
-from .metadata import ROS_DISTRO, ROSBAG2_METADATA_NAME, TopicSummary, write_metadata_yaml
+from .metadata import ROS_DISTRO, ROSBAG2_METADATA_NAME, TopicSummary, TRIAL_METADATA_NAME
+from .metadata import write_metadata_yaml
 from .msgdefs import message_definition, MsgDefinitionError
 from .qos import parse_offers, QosOffer, serialize_offers
 
@@ -66,7 +67,6 @@ PROFILE = 'ros2'
 LIBRARY = f'periwave_ros.core.bag/0.3.0; mcap-python/{_mcap_version}'
 PARAMETER_SNAPSHOT_PREFIX = 'parameters:'
 SNAPSHOT_TIME_KEY = '__time_ns'
-TRIAL_METADATA_NAME = 'trial'
 #: A flush is due at this many queued bytes even before its period.
 CHUNK_BYTES = 1 << 20
 
