@@ -4,33 +4,19 @@ MCAP bags in rosbag2's layout, written and read without ROS (no rclpy import her
 Writing: :class:`BagWriter` (crash-safe, log-time ordered, metadata.yaml version 9).
 Reading: :func:`open_bag` -> :class:`BagReader` (also truncated files).
 Repair: :func:`repair_bag`. Offline analysis: :func:`to_arrays`, :func:`to_csv`,
-:func:`parameter_timeline`. MCAP records are written and read by the ``mcap`` library; the
-on-disk format is described in ``msg_docs/bag_format.md``.
+:func:`parameter_timeline`. MCAP records are the ``mcap`` library's, metadata.yaml and the QoS
+YAML ``rosbags.rosbag2``'s; the on-disk format is described in ``msg_docs/bag_format.md``.
 """
 
 from .errors import BagError, BagFormatError, BagWriteError
 from .export import parameter_timeline, ParameterChange, to_arrays, to_csv
 from .msgdefs import full_definition, message_definition, MsgDefinitionError
 from .qos import parse_offers, QosOffer, serialize_offers
-from .reader import (
-    BagReader,
-    MetadataRecord,
-    open_bag,
-    RawMessage,
-    TopicInfo,
-    Truncation,
-)
+from .reader import BagReader, MetadataRecord, open_bag, RawMessage, TopicInfo, Truncation
 from .repair import FileRepair, regenerate_metadata, repair_bag, RepairReport
-from .writer import (
-    BagWriter,
-    format_parameter_value,
-    new_bag_dir,
-    parameter_snapshot,
-    PARAMETER_SNAPSHOT_PREFIX,
-    parse_parameter_value,
-    SNAPSHOT_TIME_KEY,
-    TRIAL_METADATA_NAME,
-)
+from .writer import BagWriter, format_parameter_value, new_bag_dir, parameter_snapshot
+from .writer import PARAMETER_SNAPSHOT_PREFIX, parse_parameter_value, SNAPSHOT_TIME_KEY
+from .writer import TRIAL_METADATA_NAME
 
 __all__ = [
     'BagError', 'BagFormatError', 'BagReader', 'BagWriteError', 'BagWriter', 'FileRepair',

@@ -16,17 +16,10 @@ class BagWriteError(BagError):
 
 
 class BagFormatError(BagError):
-    """
-    A bag file is not readable MCAP: garbage, a bad checksum or an impossible record.
-
-    A file that is merely cut short (the writer was killed) is not a format error: the
-    reader returns the complete records before the cut and reports ``truncated_at``.
-    """
+    """A file is not readable MCAP (garbage, a bad checksum); merely cut short is no error."""
 
     def __init__(self, path: 'str | Path', offset: int, reason: str):
-        self.path = Path(path)
-        self.offset = int(offset)
-        self.reason = reason
+        self.path, self.offset, self.reason = Path(path), int(offset), reason
         super().__init__(f'{self.path}: malformed MCAP at byte offset {self.offset}: {reason}')
 
     def __reduce__(self):

@@ -14,16 +14,16 @@ sorted order::
     <text of builtin_interfaces/msg/Time.msg>
 
 This mirrors rosbag2_cpp's ``LocalMessageDefinitionSource`` (Jazzy), so our schemas are byte
-for byte the ones ``ros2 bag record`` writes. The ``.msg`` files are found in the ``share/``
-directory of every prefix on ``AMENT_PREFIX_PATH`` and of this Python environment; no ROS
-Python package is imported.
+for byte the ones ``ros2 bag record`` writes (and, like it, ``ros2idl`` from ``.idl`` files
+for a type without a ``.msg``). The files are found in the ``share/`` directory of every
+prefix on ``AMENT_PREFIX_PATH`` and of this Python environment; no ROS package is imported.
 """
 
+import functools
 import os
 from pathlib import Path
 import re
 import sys
-import threading
 from typing import NamedTuple
 
 from .errors import BagError
@@ -52,20 +52,10 @@ class MessageDefinition(NamedTuple):
     text: str
 
 
-_cache: dict[tuple[str, str, tuple[str, ...]], str] = {}
-_cache_lock = threading.Lock()
-
-
 def share_directories() -> list[Path]:
     """Return the ``share/`` directories searched, in order (AMENT_PREFIX_PATH first)."""
     prefixes = [p for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
-    prefixes.append(sys.prefix)
-    seen: list[Path] = []
-    for prefix in prefixes:
-        share = Path(prefix) / 'share'
-        if share not in seen:
-            seen.append(share)
-    return seen
+    return list(dict.fromkeys(Path(prefix) / 'share' for prefix in prefixes + [sys.prefix]))
 
 
 def _split_type(type_name: str) -> tuple[str, str, str]:
@@ -77,28 +67,14 @@ def _split_type(type_name: str) -> tuple[str, str, str]:
     return package, namespace or 'msg', name
 
 
-def _find_file(type_name: str, extension: str, shares: tuple[str, ...]) -> Path | None:
-    package, namespace, name = _split_type(type_name)
-    for share in shares:
-        candidate = Path(share) / package / namespace / f'{name}{extension}'
-        if candidate.is_file():
-            return candidate
-    return None
-
-
 def _dependencies(text: str, package: str, extension: str) -> list[str]:
-    deps = set()
-    if extension == '.msg':
-        for match in _MSG_FIELD_TYPE.finditer(text):
-            field_type = match.group(1)
-            if field_type in _PRIMITIVES:
-                continue
-            deps.add(field_type if '/' in field_type else f'{package}/{field_type}')
-    else:
-        deps.update(m.group(1) for m in _IDL_INCLUDE.finditer(text))
-    return sorted(deps)
+    if extension == '.idl':
+        return sorted({m.group(1) for m in _IDL_INCLUDE.finditer(text)})
+    found = {m.group(1) for m in _MSG_FIELD_TYPE.finditer(text)} - _PRIMITIVES
+    return sorted(t if '/' in t else f'{package}/{t}' for t in found)
 
 
+@functools.lru_cache(maxsize=None)
 def _full_text(root: str, extension: str, shares: tuple[str, ...]) -> str:
     label = 'MSG: ' if extension == '.msg' else 'IDL: '
     seen: set[str] = set()
@@ -106,36 +82,28 @@ def _full_text(root: str, extension: str, shares: tuple[str, ...]) -> str:
     def append(type_name: str, depth: int) -> str:
         if depth <= 0:
             raise MsgDefinitionError(f'definition of {root} nests deeper than {_MAX_DEPTH}')
-        path = _find_file(type_name, extension, shares)
+        package, namespace, name = _split_type(type_name)
+        path = next((p for p in (Path(s) / package / namespace / f'{name}{extension}'
+                                 for s in shares) if p.is_file()), None)
         if path is None:
             raise MsgDefinitionError(
                 f'no {extension} file for {type_name} (needed by {root}) under '
                 f'{", ".join(shares) or "no share directory"}; set AMENT_PREFIX_PATH')
         text = path.read_text(encoding='utf-8')
-        package = _split_type(type_name)[0]
         parts = [text]
         for dep in _dependencies(text, package, extension):
             if dep not in seen:
                 seen.add(dep)
-                parts.append(f'\n{SECTION_RULE}\n{label}{dep}\n')
-                parts.append(append(dep, depth - 1))
+                parts += [f'\n{SECTION_RULE}\n{label}{dep}\n', append(dep, depth - 1)]
         return ''.join(parts)
 
-    return append(root, _MAX_DEPTH)
+    text = append(root, _MAX_DEPTH)
+    return f'{SECTION_RULE}\nIDL: {root}\n{text}' if extension == '.idl' else text
 
 
 def _cached(type_name: str, extension: str, search_paths) -> str:
-    shares = tuple(str(p) for p in (search_paths or share_directories()))
-    key = (type_name, extension, shares)
-    with _cache_lock:
-        if key in _cache:
-            return _cache[key]
-    text = _full_text(type_name, extension, shares)
-    if extension == '.idl':
-        text = f'{SECTION_RULE}\nIDL: {type_name}\n{text}'
-    with _cache_lock:
-        _cache[key] = text
-    return text
+    return _full_text(type_name, extension,
+                      tuple(str(p) for p in (search_paths or share_directories())))
 
 
 def full_definition(type_name: str, *, search_paths=None) -> str:
@@ -154,7 +122,6 @@ def message_definition(type_name: str, *, search_paths=None) -> MessageDefinitio
         return MessageDefinition('ros2msg', full_definition(type_name, search_paths=search_paths))
     except MsgDefinitionError as msg_error:
         try:
-            return MessageDefinition('ros2idl',
-                                     _cached(type_name, '.idl', search_paths))
+            return MessageDefinition('ros2idl', _cached(type_name, '.idl', search_paths))
         except MsgDefinitionError:
             raise msg_error from None

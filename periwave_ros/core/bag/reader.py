@@ -1,17 +1,14 @@
 """
 Read MCAP bags (a rosbag2 bag directory or one .mcap), also ones cut short by a crash.
 
-The records are parsed by the ``mcap`` library. A file with a valid footer and summary is
-opened through its summary (``mcap.reader.make_reader``: chunk indexes, statistics). A file
-without one -- the writer was killed, the disk filled up -- is walked record by record with
-``mcap.stream_reader.StreamReader`` up to the last complete record; the cut is reported in
-:attr:`BagReader.truncations` instead of raised. Anything that is not a clean prefix of an
-MCAP file (bad magic, unknown opcodes, a chunk whose checksum fails, records that contradict
-themselves) raises :class:`BagFormatError` with the file and byte offset: this module keeps
-the record framing checks that name the offset, and what a bag adds on top (the directory,
-``metadata.yaml``, files merged in log-time order, the time window).
-:meth:`BagReader.decoded_messages` decodes CDR with ``mcap_ros2`` and the schemas stored in
-the file, so no ROS installation is needed.
+The records are parsed by the ``mcap`` library: a file with a valid summary is opened
+through it (``make_reader``: chunk indexes, statistics); one without -- the writer was
+killed, the disk filled up -- is walked by one ``StreamReader`` up to the last complete
+record, and the cut is reported in :attr:`BagReader.truncations`, not raised. What is not a
+clean prefix of an MCAP file (bad magic, unknown opcodes, a chunk whose checksum fails,
+records that contradict themselves) raises :class:`BagFormatError` naming file and offset.
+On top: the directory, ``metadata.yaml`` (checked against the files), files merged in
+log-time order, the time window, and CDR decoding with ``mcap_ros2`` and the stored schemas.
 """
 
 from collections.abc import Iterable, Iterator
@@ -34,6 +31,7 @@ import yaml
 from .errors import BagError, BagFormatError
 from .metadata import bag_metadata, FileSummary, METADATA_FILE, read_metadata_yaml
 from .metadata import ROS_DISTRO, TopicSummary, TRIAL_METADATA_NAME
+
 _TIME_MAX = (1 << 64) - 1
 #: The truncation reason of a 0-byte file: the recorder created it and never wrote to it.
 EMPTY_FILE_REASON = 'the file is empty (0 bytes): nothing was ever written to it'

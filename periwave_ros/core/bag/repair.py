@@ -82,11 +82,9 @@ def _rewrite(source: Path, target: Path) -> int:
                 info = bag_metadata([], [], ros_distro=reader.ros_distro or ROS_DISTRO)
                 out.add_metadata(ROSBAG2_METADATA_NAME,
                                  {'serialized_metadata': dump_metadata_yaml(info, wrap=False)})
-            for schema in sorted(file.schemas.values(), key=lambda s: s.id):
-                out.add_schema(schema.id, schema.name, schema.encoding, schema.data)
-            for channel in sorted(file.channels.values(), key=lambda c: c.id):
-                out.add_channel(channel.id, channel.schema_id, channel.topic,
-                                channel.message_encoding, channel.metadata)
+            for record in [*sorted(file.schemas.values(), key=lambda s: s.id),
+                           *sorted(file.channels.values(), key=lambda c: c.id)]:
+                out.add_definition(record)
             for record in file.metadata:
                 out.add_metadata(record.name, record.data)
             out.commit()

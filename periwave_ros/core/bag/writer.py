@@ -1,34 +1,25 @@
 """
 Write MCAP bags in rosbag2's directory layout, crash-safe and in log-time order.
 
-A bag is a directory::
+A bag is a directory: ``metadata.yaml`` (rosbag2 bag information, version 9, as Jazzy
+writes it) and ``<bag_name>_0.mcap``, ``_1.mcap`` ... (one more per :meth:`BagWriter.split`):
+profile ``ros2``, ``ros2msg`` schemas, ``cdr``. The records are the ``mcap`` library's
+(``mcap.records`` and its ``RecordBuilder``); :class:`McapFileWriter` keeps its own chunk
+index, serialized as each chunk closes and spilled to a temporary file past 64 kB, so memory
+stays flat over hours (mcap's ``Writer`` keeps ~630 bytes a chunk until ``finish``, with no
+public way not to). On top, see ``msg_docs/bag_format.md``:
 
-    <bag_dir>/metadata.yaml          rosbag2 bag information (version 9, as Jazzy writes it)
-    <bag_dir>/<bag_name>_0.mcap      MCAP, profile ``ros2``, ``ros2msg`` schemas, ``cdr``
-    <bag_dir>/<bag_name>_1.mcap      ... one more per :meth:`BagWriter.split`
-
-The MCAP records are the ``mcap`` library's (``mcap.records``, serialized by its
-``RecordBuilder``); :class:`McapFileWriter` keeps its own chunk index, serialized as each
-chunk is closed and spilled to a temporary file past 64 kB, so the memory of a recording
-stays flat over hours (the mcap ``Writer`` keeps ~630 bytes a chunk until ``finish``, and
-offers no public way not to). What a recorder needs on top (see ``msg_docs/bag_format.md``):
-
-* **Crash safety.** Messages are kept in memory for at most ``flush_period_s`` (50 ms by
-  default). Every flush sorts them by log time, closes them into one chunk and hands the bytes
-  to the OS with a single ``write`` (no fsync: a killed process loses nothing the kernel
-  already has). :meth:`BagWriter.write` flushes when the period is due, and the recorder
-  calls :meth:`BagWriter.flush` from a timer so that a quiet topic is not held back. A schema
-  or channel is written in the chunk that holds its first message, so a reader finds it in a
-  file cut anywhere. The price is small chunks (≈ 20 a second): about 5 % extra file size for
-  indexes and no useful compression, which is why chunks are not compressed.
-* **Ordering.** Within a flush the messages are sorted, so file order is log-time order and
-  ``mcap doctor`` has nothing to report. A message whose log time is older than what is
-  already on disk is *clamped*: its log time is raised to the newest written log time (its
-  publish time is kept) and :attr:`BagWriter.clamped_count` counts it.
-* **Disk full.** Any ``OSError`` while writing becomes :class:`BagWriteError` naming the
-  file and offset. The file is cut back to the end of the last complete flush, so everything
-  written before stays readable; :meth:`BagWriter.close` then ends it with a footer if there
-  is room, and writes metadata.yaml only if every file has one.
+* **Crash safety.** Messages wait in memory at most ``flush_period_s`` (50 ms). Every flush
+  sorts them by log time, closes them into one chunk and hands the bytes to the OS in one
+  ``write`` (no fsync: a killed process loses nothing the kernel has); the recorder calls
+  :meth:`BagWriter.flush` from a timer. A schema or channel goes into the chunk that holds its
+  first message, so a file cut anywhere says what its messages are. Chunks are small
+  (≈ 20 a second, ~5 % of indexes) and, compressing little, not compressed.
+* **Ordering.** File order is log-time order. A message older than what is on disk is
+  *clamped* to the newest written log time (publish time kept), counted in ``clamped_count``.
+* **Disk full.** An ``OSError`` becomes :class:`BagWriteError` naming file and offset; the
+  file is cut back to its last complete flush, so all before stays readable; ``close`` then
+  ends it with a footer if there is room and writes metadata.yaml only if every file has one.
 """
 
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -204,22 +195,10 @@ class McapFileWriter:
         #: summary after a write failure: every reader accepts it, by scanning) or '' (none).
         self.ending = ''
 
-    @property
-    def bytes_written(self) -> int:
-        """Bytes of this file that reached the OS."""
-        return self._base
-
-    def add_schema(self, schema_id: int, name: str, encoding: str, data: bytes) -> None:
-        """Register a schema (written in the next chunk and in the summary)."""
-        self._schemas[schema_id] = Schema(schema_id, data, encoding, name)
-        self._unchunked.append(self._schemas[schema_id])
-
-    def add_channel(self, channel_id: int, schema_id: int, topic: str, message_encoding: str,
-                    metadata: Mapping[str, str]) -> None:
-        """Register a channel (written in the next chunk and in the summary)."""
-        self._channels[channel_id] = Channel(channel_id, topic, message_encoding,
-                                             dict(metadata), schema_id)
-        self._unchunked.append(self._channels[channel_id])
+    def add_definition(self, record: Schema | Channel) -> None:
+        """Register a schema or channel: written in the next chunk and in the summary."""
+        (self._schemas if isinstance(record, Schema) else self._channels)[record.id] = record
+        self._unchunked.append(record)
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         record = _serialized(Metadata(name, {str(k): str(v) for k, v in data.items()}))
@@ -372,15 +351,11 @@ class McapFileWriter:
 
 # --- the bag --------------------------------------------------------------------------------
 
-@dataclass
 class _Topic:
-    channel_id: int
-    name: str
-    type_name: str
-    schema_id: int
-    qos: str
-    type_hash: str
-    sequence: int = 0
+    __slots__ = ('channel', 'type_name', 'sequence')
+
+    def __init__(self, channel: Channel, type_name: str):
+        self.channel, self.type_name, self.sequence = channel, type_name, 0
 
 
 _VALID_NAME = re.compile(r'^[A-Za-z0-9_.\-]+$')
@@ -390,58 +365,50 @@ class BagWriter:
     """
     Record raw CDR messages into a rosbag2-layout MCAP bag directory.
 
-    ``bag_dir`` is created (an existing non-empty directory is refused); files are named
-    ``<bag_name>_<n>.mcap`` with ``bag_name`` defaulting to the directory's name. Thread-safe:
-    ``write`` may be called from several callback threads and ``flush`` from a timer.
-
-    Per-trial bags: close this writer and open a new one on :func:`new_bag_dir`.
-    :meth:`split` instead continues the *same* bag in a new file, like rosbag2's splitting.
+    ``bag_dir`` is created (an existing non-empty directory is refused); its files are named
+    ``<directory name>_<n>.mcap``. Thread-safe: ``write`` may be called from several callback
+    threads and ``flush`` from a timer. Per-trial bags: close this writer and open a new one
+    on :func:`new_bag_dir`; :meth:`split` instead continues the *same* bag in a new file.
     """
 
-    def __init__(self, bag_dir: str | Path, *, bag_name: str | None = None,
-                 flush_period_s: float = 0.05, ros_distro: str = ROS_DISTRO,
+    def __init__(self, bag_dir: str | Path, *, flush_period_s: float = 0.05,
                  opener: Opener | None = None):
         self._dir = Path(bag_dir)
-        self._name = bag_name or self._dir.name
+        self._name = self._dir.name
         if not _VALID_NAME.match(self._name):
             raise BagWriteError(f'bag name {self._name!r} is not a plain file name',
                                 path=self._dir)
         if flush_period_s <= 0:
             raise BagWriteError(f'flush_period_s must be > 0, got {flush_period_s}')
         self._flush_period = float(flush_period_s)
-        self._ros_distro = ros_distro
         self._opener = opener
         self._lock = threading.RLock()
         self._topics: dict[str, _Topic] = {}
-        self._schemas: dict[str, tuple[int, str, bytes]] = {}
+        self._schemas: dict[str, Schema] = {}
         self._pending: list[tuple[int, int, int, int, bytes]] = []
         self._pending_bytes = 0
         self._floor = 0             # newest log time written to a chunk
         self._next_flush = time.monotonic() + self._flush_period
         self._files: list[FileSummary] = []
-        self._closed_bytes = 0
+        self._endings: list[str] = []
+        self._done_counts: dict[int, int] = {}
         self._custom_data: dict[str, str] = {}
         self._message_count = 0
-        self._done_counts: dict[int, int] = {}
         self.clamped_count = 0
-        self.missing_definitions: list[str] = []
         self._closed = False
-        self._endings: list[str] = []
         #: After close: why the bag is not complete (BagWriteError), None if it is.
         self.close_problem: BagWriteError | None = None
         created = self._make_dir()
         try:
             self._file = self._open_file(0)
         except BagWriteError:
-            # A bag that could not even start (a full disk) leaves no empty directory.
-            if created:
+            if created:    # a bag that could not even start (a full disk) leaves no directory
                 try:
                     self._dir.rmdir()
                 except OSError:
                     pass
             raise
 
-    # -- properties
     @property
     def path(self) -> Path:
         """Return the bag directory."""
@@ -453,11 +420,6 @@ class BagWriter:
         return self._message_count
 
     @property
-    def bytes_written(self) -> int:
-        """Bytes handed to the OS, over all files of the bag."""
-        return self._closed_bytes + self._file.bytes_written
-
-    @property
     def closed(self) -> bool:
         return self._closed
 
@@ -466,7 +428,6 @@ class BagWriter:
         """Return the write error that stopped this writer, if any."""
         return self._file.failed
 
-    # -- setup
     def _make_dir(self) -> bool:
         """Create the bag directory; return True if it did not exist before."""
         try:
@@ -486,20 +447,14 @@ class BagWriter:
         writer = McapFileWriter(self._dir / f'{self._name}_{index}.mcap', opener=self._opener)
         # An early rosbag2 record tells rosbag2's reader the metadata version (9), so it parses
         # our string QoS policies even before close() writes the final one.
-        info = bag_metadata([], [], ros_distro=self._ros_distro)
-        writer.add_metadata(ROSBAG2_METADATA_NAME,
-                            {'serialized_metadata': dump_metadata_yaml(info, wrap=False)})
-        # every file of the bag has the same schema and channel ids
-        for name, (schema_id, encoding, data) in self._schemas.items():
-            writer.add_schema(schema_id, name, encoding, data)
-        for topic in self._topics.values():
-            writer.add_channel(topic.channel_id, topic.schema_id, topic.name, 'cdr',
-                               self._channel_metadata(topic))
+        writer.add_metadata(ROSBAG2_METADATA_NAME, {
+            'serialized_metadata': dump_metadata_yaml(bag_metadata([], []), wrap=False)})
+        for record in [*self._schemas.values(), *(t.channel for t in self._topics.values())]:
+            writer.add_definition(record)       # the same ids in every file of the bag
         try:
             writer.commit()
         except BagWriteError:
-            # Nothing of this file reached the disk (a full disk): leave no 0-byte .mcap.
-            writer.abandon()
+            writer.abandon()      # nothing reached the disk (a full disk): no 0-byte .mcap
             try:
                 writer.path.unlink(missing_ok=True)
             except OSError:
@@ -507,17 +462,12 @@ class BagWriter:
             raise
         return writer
 
-    @staticmethod
-    def _channel_metadata(topic: _Topic) -> dict[str, str]:
-        return {'offered_qos_profiles': topic.qos, 'topic_type_hash': topic.type_hash}
-
     def _check_open(self) -> None:
         if self._closed:
             raise BagWriteError(f'bag {self._dir} is closed', path=self._dir)
         if self._file.failed:
             raise self._file.failed
 
-    # -- API
     def add_topic(self, topic: str, type_name: str, *,
                   offered_qos_profiles: str | Sequence[QosOffer] = '',
                   definition: str | None = None, type_description_hash: str = '',
@@ -526,9 +476,8 @@ class BagWriter:
         Register a topic; return its channel id (the same id again for a known topic).
 
         ``offered_qos_profiles`` is the YAML string rosbag2 stores or a list of
-        :class:`~periwave_ros.core.bag.qos.QosOffer` (written with ``serialize_offers``).
-        ``definition`` defaults to the full definition found on AMENT_PREFIX_PATH; if none is
-        found the schema is written empty and the type is listed in ``missing_definitions``.
+        :class:`~periwave_ros.core.bag.qos.QosOffer`. ``definition`` defaults to the full
+        definition found on AMENT_PREFIX_PATH; if none is found the schema is written empty.
         """
         if not isinstance(offered_qos_profiles, str):
             offered_qos_profiles = serialize_offers(offered_qos_profiles)
@@ -544,7 +493,7 @@ class BagWriter:
                 if known.type_name != type_name:
                     raise BagWriteError(f'topic {topic} is recorded as {known.type_name}, not '
                                         f'{type_name}', path=self._dir)
-                return known.channel_id
+                return known.channel.id
             schema = self._schemas.get(type_name)
             if schema is None:
                 encoding = definition_encoding
@@ -553,18 +502,16 @@ class BagWriter:
                         encoding, definition = message_definition(type_name)
                     except MsgDefinitionError as err:
                         _LOG.warning('no message definition for %s: %s', type_name, err)
-                        self.missing_definitions.append(type_name)
                         encoding, definition = 'ros2msg', ''
-                schema = (len(self._schemas) + 1, encoding, definition.encode('utf-8'))
+                schema = Schema(len(self._schemas) + 1, definition.encode(), encoding, type_name)
                 self._schemas[type_name] = schema
-                self._file.add_schema(schema[0], type_name, schema[1], schema[2])
-            info = _Topic(channel_id=len(self._topics) + 1, name=topic, type_name=type_name,
-                          schema_id=schema[0], qos=offered_qos_profiles,
-                          type_hash=type_description_hash)
-            self._topics[topic] = info
-            self._file.add_channel(info.channel_id, info.schema_id, topic, 'cdr',
-                                   self._channel_metadata(info))
-            return info.channel_id
+                self._file.add_definition(schema)
+            channel = Channel(len(self._topics) + 1, topic, 'cdr', {
+                'offered_qos_profiles': offered_qos_profiles,
+                'topic_type_hash': type_description_hash}, schema.id)
+            self._topics[topic] = _Topic(channel, type_name)
+            self._file.add_definition(channel)
+            return channel.id
 
     def write(self, topic: str, data: bytes, log_time_ns: int,
               publish_time_ns: int | None = None) -> None:
@@ -591,7 +538,7 @@ class BagWriter:
                 raise BagWriteError(f'topic {topic} was not added to bag {self._dir}',
                                     path=self._dir)
             append = self._pending.append
-            floor, channel_id, sequence = self._floor, info.channel_id, info.sequence
+            floor, channel_id, sequence = self._floor, info.channel.id, info.sequence
             size = clamped = 0
             for data, log_ns, publish_ns in messages:
                 if log_ns < floor:
@@ -601,12 +548,9 @@ class BagWriter:
                         sequence, data if type(data) is bytes else bytes(data)))
                 sequence += 1
                 size += len(data) + 31
-            count = sequence - info.sequence
-            if not count:
-                return
+            self._message_count += sequence - info.sequence
             info.sequence = sequence
             self.clamped_count += clamped
-            self._message_count += count
             self._pending_bytes += size
             if now >= self._next_flush or self._pending_bytes >= CHUNK_BYTES:
                 self._flush_locked(now)
@@ -630,10 +574,9 @@ class BagWriter:
     def flush(self) -> None:
         """Write every queued message to the OS now (call from a timer every flush period)."""
         with self._lock:
-            if self._closed:
-                return
-            self._check_open()
-            self._flush_locked(time.monotonic())
+            if not self._closed:
+                self._check_open()
+                self._flush_locked(time.monotonic())
 
     def _flush_locked(self, now: float) -> None:
         self._next_flush = now + self._flush_period
@@ -660,11 +603,10 @@ class BagWriter:
             except BagWriteError:
                 pass
         stats = file.stats
-        summary = FileSummary(path=file.path.name, start_time_ns=stats.start_time_ns,
-                              end_time_ns=stats.end_time_ns, message_count=stats.message_count)
-        files = self._files + [summary]
+        summary = FileSummary(file.path.name, stats.start_time_ns, stats.end_time_ns,
+                              stats.message_count)
         if file.failed is None:
-            info = self._information(files)
+            info = self._information(self._files + [summary])
             try:
                 file.add_metadata(ROSBAG2_METADATA_NAME,
                                   {'serialized_metadata': dump_metadata_yaml(info, wrap=False)})
@@ -673,19 +615,18 @@ class BagWriter:
         file.finish()
         self._endings.append(file.ending)
         self._files.append(summary)
-        self._closed_bytes += file.bytes_written
         for channel_id, count in stats.channel_counts.items():
             self._done_counts[channel_id] = self._done_counts.get(channel_id, 0) + count
 
     def _information(self, files: Sequence[FileSummary]) -> dict[str, Any]:
         current = {} if self._file.finished else self._file.stats.channel_counts
-        topics = [TopicSummary(name=t.name, type_name=t.type_name, offered_qos_profiles=t.qos,
-                               type_description_hash=t.type_hash,
-                               message_count=self._done_counts.get(t.channel_id, 0)
-                               + current.get(t.channel_id, 0))
+        topics = [TopicSummary(t.channel.topic, t.type_name,
+                               t.channel.metadata['offered_qos_profiles'],
+                               t.channel.metadata['topic_type_hash'],
+                               message_count=self._done_counts.get(t.channel.id, 0)
+                               + current.get(t.channel.id, 0))
                   for t in self._topics.values()]
-        return bag_metadata(files, topics, custom_data=self._custom_data,
-                            ros_distro=self._ros_distro)
+        return bag_metadata(files, topics, custom_data=self._custom_data)
 
     def close(self) -> None:
         """
