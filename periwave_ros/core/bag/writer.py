@@ -23,7 +23,6 @@ public way not to). On top, see ``msg_docs/bag_format.md``:
 """
 
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
 import io
 import logging
 from operator import itemgetter
@@ -47,7 +46,7 @@ import yaml
 
 from .errors import BagWriteError
 from .metadata import bag_metadata, dump_metadata_yaml, FileSummary, METADATA_FILE
-from .metadata import ROS_DISTRO, ROSBAG2_METADATA_NAME, TopicSummary, TRIAL_METADATA_NAME
+from .metadata import ROSBAG2_METADATA_NAME, TopicSummary, TRIAL_METADATA_NAME
 from .metadata import write_metadata_yaml
 from .msgdefs import message_definition, MsgDefinitionError
 from .qos import parse_offers, QosOffer, serialize_offers
@@ -123,24 +122,6 @@ def new_bag_dir(output_dir: str | Path, *, trial_id: str = '',
 
 # --- one MCAP file --------------------------------------------------------------------------
 
-@dataclass
-class _FileStats:
-    message_count: int = 0
-    start_time_ns: int = 0
-    end_time_ns: int = 0
-    channel_counts: dict[int, int] = field(default_factory=dict)
-
-    def add(self, count: int, start: int, end: int, counts: Mapping[int, int]) -> None:
-        if self.message_count == 0:
-            self.start_time_ns, self.end_time_ns = start, end
-        else:
-            self.start_time_ns = min(self.start_time_ns, start)
-            self.end_time_ns = max(self.end_time_ns, end)
-        self.message_count += count
-        for channel_id, n in counts.items():
-            self.channel_counts[channel_id] = self.channel_counts.get(channel_id, 0) + n
-
-
 def _serialized(*records) -> bytes:
     builder = RecordBuilder()
     for record in records:
@@ -188,7 +169,9 @@ class McapFileWriter:
         self._chunk_count = 0
         self._metadata_indexes: list[MetadataIndex] = []
         self._uncommitted: list[tuple[int, int, int, dict[int, int]]] = []
-        self.stats = _FileStats()
+        #: What reached the OS: messages, first and last log time, and counts per channel.
+        self.stats = FileSummary(self.path.name)
+        self.channel_counts: dict[int, int] = {}
         self.failed: BagWriteError | None = None
         self.finished = False
         #: How :meth:`finish` ended the file: 'summary' (complete), 'footer' (a footer with no
@@ -250,8 +233,14 @@ class McapFileWriter:
             self._fail(err)
         self._base += len(data)
         self._staged.clear()
+        stats = self.stats
         for count, start, end, counts in self._uncommitted:
-            self.stats.add(count, start, end, counts)
+            first = not stats.message_count
+            stats.start_time_ns = start if first else min(stats.start_time_ns, start)
+            stats.end_time_ns = end if first else max(stats.end_time_ns, end)
+            stats.message_count += count
+            for channel_id, n in counts.items():
+                self.channel_counts[channel_id] = self.channel_counts.get(channel_id, 0) + n
         self._uncommitted.clear()
         return len(data)
 
@@ -288,7 +277,7 @@ class McapFileWriter:
         group(Opcode.SCHEMA, self._schemas.values())
         group(Opcode.CHANNEL, self._channels.values())
         group(Opcode.STATISTICS, [Statistics(
-            0, len(self._channels), dict(stats.channel_counts), self._chunk_count,
+            0, len(self._channels), dict(self.channel_counts), self._chunk_count,
             stats.message_count, stats.end_time_ns, stats.start_time_ns,
             len(self._metadata_indexes), len(self._schemas))])
         self._chunk_indexes.seek(0)
@@ -470,14 +459,13 @@ class BagWriter:
 
     def add_topic(self, topic: str, type_name: str, *,
                   offered_qos_profiles: str | Sequence[QosOffer] = '',
-                  definition: str | None = None, type_description_hash: str = '',
-                  definition_encoding: str = 'ros2msg') -> int:
+                  type_description_hash: str = '') -> int:
         """
         Register a topic; return its channel id (the same id again for a known topic).
 
         ``offered_qos_profiles`` is the YAML string rosbag2 stores or a list of
-        :class:`~periwave_ros.core.bag.qos.QosOffer`. ``definition`` defaults to the full
-        definition found on AMENT_PREFIX_PATH; if none is found the schema is written empty.
+        :class:`~periwave_ros.core.bag.qos.QosOffer`. The schema is the full definition found
+        on AMENT_PREFIX_PATH (:func:`~.msgdefs.message_definition`), else empty.
         """
         if not isinstance(offered_qos_profiles, str):
             offered_qos_profiles = serialize_offers(offered_qos_profiles)
@@ -496,13 +484,11 @@ class BagWriter:
                 return known.channel.id
             schema = self._schemas.get(type_name)
             if schema is None:
-                encoding = definition_encoding
-                if definition is None:
-                    try:
-                        encoding, definition = message_definition(type_name)
-                    except MsgDefinitionError as err:
-                        _LOG.warning('no message definition for %s: %s', type_name, err)
-                        encoding, definition = 'ros2msg', ''
+                try:
+                    encoding, definition = message_definition(type_name)
+                except MsgDefinitionError as err:
+                    _LOG.warning('no message definition for %s: %s', type_name, err)
+                    encoding, definition = 'ros2msg', ''
                 schema = Schema(len(self._schemas) + 1, definition.encode(), encoding, type_name)
                 self._schemas[type_name] = schema
                 self._file.add_definition(schema)
@@ -602,11 +588,8 @@ class BagWriter:
                 self._flush_locked(time.monotonic())
             except BagWriteError:
                 pass
-        stats = file.stats
-        summary = FileSummary(file.path.name, stats.start_time_ns, stats.end_time_ns,
-                              stats.message_count)
         if file.failed is None:
-            info = self._information(self._files + [summary])
+            info = self._information(self._files + [file.stats])
             try:
                 file.add_metadata(ROSBAG2_METADATA_NAME,
                                   {'serialized_metadata': dump_metadata_yaml(info, wrap=False)})
@@ -614,12 +597,12 @@ class BagWriter:
                 pass
         file.finish()
         self._endings.append(file.ending)
-        self._files.append(summary)
-        for channel_id, count in stats.channel_counts.items():
+        self._files.append(file.stats)
+        for channel_id, count in file.channel_counts.items():
             self._done_counts[channel_id] = self._done_counts.get(channel_id, 0) + count
 
     def _information(self, files: Sequence[FileSummary]) -> dict[str, Any]:
-        current = {} if self._file.finished else self._file.stats.channel_counts
+        current = {} if self._file.finished else self._file.channel_counts
         topics = [TopicSummary(t.channel.topic, t.type_name,
                                t.channel.metadata['offered_qos_profiles'],
                                t.channel.metadata['topic_type_hash'],
@@ -700,7 +683,3 @@ class BagWriter:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         self.close()
-
-    def __repr__(self) -> str:
-        return (f'BagWriter({str(self._dir)!r}, messages={self._message_count}, '
-                f'closed={self._closed})')
