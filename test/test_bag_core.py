@@ -244,6 +244,22 @@ def test_core_never_imports_rclpy():
     assert result.returncode == 0, result.stderr.decode()
 
 
+def test_core_touches_no_private_name_of_mcap():
+    """Only mcap's public API: no name-mangled attribute, no ``mcap._module`` (issue 22)."""
+    import ast
+    import re
+    for path in sorted((REPO / 'periwave_ros' / 'core' / 'bag').glob('*.py')):
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                assert not re.search(r'(^|\.)_', node.module), f'{path.name}: {node.module}'
+            names = [node.attr] if isinstance(node, ast.Attribute) else \
+                [node.value] if isinstance(node, ast.Constant) and isinstance(
+                    node.value, str) else []
+            for name in names:
+                assert not re.fullmatch(r'_[A-Za-z]\w*__\w+', name), f'{path.name}: {name}'
+
+
 # --- crash safety ---------------------------------------------------------------------------
 
 CHILD = textwrap.dedent("""
