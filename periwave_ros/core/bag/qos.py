@@ -91,9 +91,8 @@ def _agreed(offered: list[str], strong: str, weak: str, warnings: list[str],
 
 def request_is_compatible(requested: RequestedQos, offer: QosOffer) -> bool:
     """Return True if a subscription asking ``requested`` connects to a publisher offering it."""
-    if requested.reliability == 'reliable' and offer.reliability == 'best_effort':
-        return False
-    return not (requested.durability == 'transient_local' and offer.durability == 'volatile')
+    return not (requested.reliability == 'reliable' and offer.reliability == 'best_effort'
+                or requested.durability == 'transient_local' and offer.durability == 'volatile')
 
 
 def _effectively_same(a: QosOffer, b: QosOffer) -> bool:
@@ -119,12 +118,10 @@ def adapt_offer_to_recorded_offers(offers: Sequence[QosOffer]) -> tuple[QosOffer
     """
     if not offers:
         return replace(ROSBAG2_DEFAULT, depth=PLAYER_DEPTH_VOLATILE), ''
-    first = offers[0]
-    warning = ''
+    first, warning = offers[0], ''
     if not all(_effectively_same(first, other) for other in offers[1:]):
-        first = ROSBAG2_DEFAULT
-        warning = ('the recorded publishers offered different QoS profiles; offering the '
-                   'default (reliable, volatile)')
+        first, warning = ROSBAG2_DEFAULT, ('the recorded publishers offered different QoS '
+                                           'profiles; offering the default (reliable, volatile)')
     depth = PLAYER_DEPTH_LATCHED if first.durability == 'transient_local' else \
         PLAYER_DEPTH_VOLATILE
     for policy in ('reliability', 'durability', 'liveliness'):

@@ -143,16 +143,13 @@ def repair_bag(bag_dir: str | Path, *, keep_original: bool = False) -> RepairRep
         if complete:
             report.files.append(FileRepair(path, 'ok', count, original_size=size))
             continue
-        tmp = path.with_name(path.name + '.repairing')
-        backup = path.with_name(path.name + '.orig')
-        if tmp.exists():
-            tmp.unlink()
+        tmp, backup = path.with_name(path.name + '.repairing'), path.with_name(path.name + '.orig')
+        tmp.unlink(missing_ok=True)
         try:
             written = _rewrite(path, tmp)
             _verify(tmp, written)
         except BaseException:
-            if tmp.exists():
-                tmp.unlink()
+            tmp.unlink(missing_ok=True)
             raise
         if backup.exists():
             raise BagWriteError(f'{backup} already exists; move it away and run repair again',
