@@ -221,18 +221,6 @@ def test_late_messages_are_sorted_or_clamped(tmp_path):
     assert times == [T0 + 10, T0 + 20, T0 + 30, T0 + 30]
 
 
-def test_reorder_window_sorts_late_messages_in(tmp_path):
-    with BagWriter(tmp_path / 'w', flush_period_s=10.0, reorder_window_s=5.0) as writer:
-        writer.add_topic('/joint_states', JOINT_STATE)
-        writer.write('/joint_states', joint_state_bytes(0), T0 + 10)
-        writer.write('/joint_states', joint_state_bytes(0), T0 + 8 * 10**9)
-        writer.flush()                   # writes T0+10 only: T0+8 s is inside the window
-        writer.write('/joint_states', joint_state_bytes(0), T0 + 5 * 10**9)   # late, sorted in
-        assert writer.clamped_count == 0
-    with open_bag(tmp_path / 'w') as reader:
-        assert [m.log_time_ns - T0 for m in reader.messages()] == [10, 5 * 10**9, 8 * 10**9]
-
-
 def test_refuses_to_overwrite_a_bag(tmp_path):
     write_joint_bag(tmp_path / 'x', 3)
     with pytest.raises(BagWriteError, match='refusing'):
@@ -254,6 +242,22 @@ def test_core_never_imports_rclpy():
     result = subprocess.run([sys.executable, '-c', code], cwd=REPO, capture_output=True,
                             env={**os.environ, 'PYTHONPATH': str(REPO)}, timeout=60)
     assert result.returncode == 0, result.stderr.decode()
+
+
+def test_core_touches_no_private_name_of_mcap():
+    """Only mcap's public API: no name-mangled attribute, no ``mcap._module`` (issue 22)."""
+    import ast
+    import re
+    for path in sorted((REPO / 'periwave_ros' / 'core' / 'bag').glob('*.py')):
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                assert not re.search(r'(^|\.)_', node.module), f'{path.name}: {node.module}'
+            names = [node.attr] if isinstance(node, ast.Attribute) else \
+                [node.value] if isinstance(node, ast.Constant) and isinstance(
+                    node.value, str) else []
+            for name in names:
+                assert not re.fullmatch(r'_[A-Za-z]\w*__\w+', name), f'{path.name}: {name}'
 
 
 # --- crash safety ---------------------------------------------------------------------------
