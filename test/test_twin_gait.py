@@ -213,3 +213,22 @@ def test_the_converged_solver_defaults_hold_at_a_finer_setting(default_run):
     assert default_run['servo_path'] == finer['servo_path'] == 'precomputed'
     assert abs(finer['bl_per_cycle'] - default_run['bl_per_cycle']) < 0.03 * abs(
         default_run['bl_per_cycle'])
+
+
+@pytest.mark.parametrize('changes', [
+    {'a_vert_deg': 40.0, 'phi': math.pi, 'frequency': 0.15},  # needs 2.17 s > ramp_time 2 s
+    {'a_vert_deg': 35.0, 'phi': 3 * math.pi / 2, 'frequency': 0.15},  # 2 s is enough
+])
+def test_an_offline_run_ramps_as_the_gait_node_does(changes):
+    # the node stretches a start ramp the wave needs longer than ramp_time (issue 21.3); an
+    # offline run that played the bare ramp_time drove the pulleys past max_pulley_speed
+    from periwave_ros.core.twin import offline
+    values = config.GAIT_TABLE.defaults().replace(**changes)
+    node = gait.GaitGenerator(target=config.wave_params(values),
+                              limits=config.slew_limits(values), ramp_time=values.ramp_time,
+                              cycles=1, adapt=config.adapter(values))
+    node.start()
+    run = offline._generator(config.wave_params(values),
+                             {'ramp_time': values.ramp_time, 'cycles': 1})
+    assert run.state.ramp_duration == pytest.approx(node.state.ramp_duration)
+    assert run.state.ramp_duration >= values.ramp_time

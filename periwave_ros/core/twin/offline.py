@@ -88,6 +88,16 @@ def _split(setting: Mapping[str, Any]):
     return values, robot, terrain, config.wave_params(gait_values)
 
 
+def _generator(wave, values: Mapping[str, Any]) -> GaitGenerator:
+    """Return the gait of a run, started: as the gait node plays it (ramps it stretches too)."""
+    gait = config.GAIT_TABLE.defaults()
+    generator = GaitGenerator(target=wave, limits=config.slew_limits(gait),
+                              ramp_time=float(values['ramp_time']),
+                              cycles=int(values['cycles']), adapt=config.adapter(gait))
+    generator.start()
+    return generator
+
+
 @dataclass
 class _Rates:
     """Step counts: physics steps per servo step, servo steps per gait tick, ticks per row."""
@@ -363,10 +373,7 @@ def run_setting(setting: Mapping[str, Any], *, render_dir: str = '',
         from periwave_ros.core.twin.render import FrameWriter
         frames = FrameWriter(sim.model, render_dir)
     sim.step(int(round(values['settle_time'] / robot.timestep)))
-    generator = GaitGenerator(target=wave, limits=config.slew_limits(
-        config.GAIT_TABLE.defaults()), ramp_time=float(values['ramp_time']),
-        cycles=int(values['cycles']))
-    generator.start()
+    generator = _generator(wave, values)
     start_centre, start_quaternion = sim.body_pose()
     start_time = sim.time
     max_time = (values['cycles'] / max(wave.frequency, 1e-9) + 4 * values['ramp_time'] + 5.0)
@@ -378,10 +385,7 @@ def run_setting(setting: Mapping[str, Any], *, render_dir: str = '',
                robot.stall_torque, robot.pulley_radius, max_time)
         plan = _plan(servos, mapping, geometry, generator, rates, max_time, key)
         if plan.spools is None:  # the load decides: the coupled loop from the start
-            generator = GaitGenerator(target=wave, limits=config.slew_limits(
-                config.GAIT_TABLE.defaults()), ramp_time=float(values['ramp_time']),
-                cycles=int(values['cycles']))
-            generator.start()
+            generator = _generator(wave, values)
             plan = None
     if plan is not None:
         played = _play_planned(sim, plan, rates, max_time, frames, frame_rate, observe)
