@@ -1,5 +1,5 @@
 """
-The documentation registry: every node's parameter table, rendered for docs/parameters.md and params/.
+The documentation registry: every node's parameter table, for docs/parameters.md and params/.
 
 It sits above every table (gait and kinematics in :mod:`periwave_ros.core.config`, the
 bridge's, the recorder's and the player's) and no node imports it: only the one generator,
