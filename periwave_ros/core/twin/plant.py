@@ -180,15 +180,7 @@ class PhysicsLoop:
             self._thread = None
 
     def _run(self) -> None:
-        robot, sim = self.link.robot, self.sim
-        count = len(self.link.axes)
-        cords = np.array([c for _, c in self.link.axes])
-        shared = np.frombuffer(self.link.angles, dtype=float)
-        start = np.array(shared[2 * count:3 * count])
-        direction = np.array(shared[3 * count:4 * count])
-        reference = robot.geometry_d + self._l_ref
-        steps = max(1, int(round(self._period / robot.timestep)))
-        spools = np.full(count, reference)
+        spools = np.full(len(self.link.axes), self.link.robot.geometry_d + self._l_ref)
         climbed = False
         started = time.monotonic()
         while not self._stop.is_set():
@@ -198,22 +190,40 @@ class PhysicsLoop:
                 self._write(0.0, climbed)
                 self._reset.clear()
                 self._reset_done.set()
-            copied = np.array(shared)  # a torn copy mixes two consecutive 5 ms ticks at most
-            base, rate, copied_at = copied[:count], copied[count:2 * count], copied[-1]
-            wall = time.monotonic() - started
-            chunks = 0
-            while sim.time < wall and chunks < 25:  # at most 50 ms of catching up at once
-                ahead = min(max(0.0, started + sim.time - copied_at), 0.05)
-                spools[cords] = reference + robot.pulley_radius * direction * (
-                    base + rate * ahead - start)
-                sim.set_spools(spools)
-                sim.step(steps)
-                chunks += 1
-            climbed = climbed or sim.pair_on_step()
+            self.advance(started, time.monotonic() - started, spools)
+            climbed = climbed or self.sim.pair_on_step()
             self._write(time.monotonic() - started, climbed)
-            early = sim.time - (time.monotonic() - started)
+            early = self.sim.time - (time.monotonic() - started)
             if early > 0:
                 self._stop.wait(min(early, 0.05))
+
+    def advance(self, started: float, until: float, spools: np.ndarray,
+                max_chunks: int = 25) -> None:
+        """
+        Step the physics toward ``until`` [s of simulated time] from the shared axis angles.
+
+        ``started`` is the monotonic time of simulated time 0; ``spools`` (cord order) is
+        updated in place with the cord paid out. At most ``max_chunks`` servo periods (50 ms)
+        at once, so the state is written between them.
+        """
+        robot, sim = self.link.robot, self.sim
+        count = len(self.link.axes)
+        cords = np.array([c for _, c in self.link.axes])
+        shared = np.frombuffer(self.link.angles, dtype=float)
+        start = np.array(shared[2 * count:3 * count])
+        direction = np.array(shared[3 * count:4 * count])
+        reference = robot.geometry_d + self._l_ref
+        steps = max(1, int(round(self._period / robot.timestep)))
+        copied = np.array(shared)  # a torn copy mixes two consecutive 5 ms ticks at most
+        base, rate, copied_at = copied[:count], copied[count:2 * count], copied[-1]
+        chunks = 0
+        while sim.time < until and chunks < max_chunks:
+            ahead = min(max(0.0, started + sim.time - copied_at), 0.05)
+            spools[cords] = reference + robot.pulley_radius * direction * (
+                base + rate * ahead - start)
+            sim.set_spools(spools)
+            sim.step(steps)
+            chunks += 1
 
     def _write(self, wall: float, climbed: bool) -> None:
         sim = self.sim
