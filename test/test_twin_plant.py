@@ -98,6 +98,37 @@ def test_plant_keeps_the_wall_clock(plant):
     assert abs(snap.sim_time - snap.wall_time) < 0.2
 
 
+def test_a_physics_that_lags_plays_the_pulleys_as_they_turned_at_its_own_time():
+    # the physics fell 1 s behind the bus (a loaded machine): catching up, it must pay out the
+    # cord each pulley had paid out at the simulated instant, not the latest angle (which
+    # compressed the servo motion into jerks the one-way legs rectified: the twin walked
+    # 40x faster in the loop than offline, docs/twin.md)
+    import multiprocessing
+    from periwave_ros.core.twin.plant import PhysicsLoop, PlantLink
+    robot = RobotParams()
+    bus = VirtualBus(IDS)  # not served: the test makes the bus ticks itself
+    try:
+        link = PlantLink(multiprocessing.get_context('spawn'), robot, default_axes())
+        link.attach(bus)
+        loop = PhysicsLoop(link, TerrainParams(), niceness=0)
+        reference = robot.geometry_d + 0.015
+        spools = np.full(8, reference)
+        loop._place(spools.copy())
+        started = time.monotonic()
+        rate = 1.0  # [rad/s] axis 1 (joint 1's upper cord) turns for a second
+        for tick in range(1, 201):
+            bus.move_shaft(1, rate * 0.005 * TICKS_PER_RAD)
+            link.couple(started + 0.005 * tick)
+        paid_out = {}
+        while loop.sim.time < 1.0 - 1e-9:
+            loop.advance(started, 1.0, spools, max_chunks=1)
+            paid_out[round(loop.sim.time, 3)] = spools[0] - reference
+        for at in (0.25, 0.5, 0.75, 1.0):  # [m] the pulley's angle then times its radius
+            assert paid_out[at] == pytest.approx(robot.pulley_radius * rate * at, abs=2e-5), at
+    finally:
+        bus.close()
+
+
 def _start_twin(*ros_params):
     command = [sys.executable, '-m', 'periwave_ros.twin']
     if ros_params:

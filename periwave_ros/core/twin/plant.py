@@ -11,8 +11,14 @@ Two processes share one block of memory (:class:`PlantLink`):
   reads 0 %. No other thread runs Python there: a second one taking the GIL delayed the bus's
   replies by up to 100 ms on a loaded machine.
 * the **physics process** (:class:`PhysicsLoop`) pays out
-  ``D + l_ref + radius x direction x (angle - angle at start)`` of each cord (extrapolating
-  the copied angles with their velocities) and steps MuJoCo up to the wall clock.
+  ``D + l_ref + radius x direction x (angle - angle at start)`` of each cord and steps MuJoCo
+  up to the wall clock. The angle is the one the axis had at the simulated instant: the bus
+  keeps the last ``HISTORY_S`` of copies (:meth:`PlantLink.angles_at` interpolates them, and
+  extrapolates the latest with its velocity for at most ``EXTRAPOLATE_S``), so a physics
+  that falls behind the wall clock plays the servo motion late but as it was. (Paying out
+  the latest angle instead compressed the motion missed while behind into one jump of up to
+  2 mm per 2 ms, and the one-way legs rectified those jerks: the twin walked 40x faster in
+  the loop than offline, docs/twin.md.)
 
 The robot starts straight at ``l_ref`` with every axis where it is: that is the reference
 pose, as ``bringup`` calibrates the virtual robot. Pure Python (no rclpy).
@@ -31,6 +37,10 @@ from periwave_ros.core import control_table as ct
 from periwave_ros.core.twin.model import RobotParams, TerrainParams
 
 PHYSICS_NICENESS = 5   # the bus and the bridge must answer on time; the physics may lag
+HISTORY_S = 20.0       # [s] of axis copies kept: how far the physics may lag and stay exact
+EXTRAPOLATE_S = 0.05   # [s] longest extrapolation of the latest copy
+_COPY_PERIOD_S = 0.005  # the bus's background tick
+_MARGIN = 64           # copies the reader leaves alone at the old end (the writer reuses them)
 _SIM_T, _WALL_T, _CLIMBED, _BODY = 0, 1, 2, 3   # body: x y z qw qx qy qz
 
 
@@ -74,9 +84,11 @@ class PlantLink:
         if sorted(c for _, c in self.axes) != list(range(cords)):
             raise ValueError(f'axes {self.axes}: need one axis per cord, cords 0..{cords - 1}')
         self.layout = _layout(robot.num_modules, cords, robot.num_joints)
-        # angles [rad], velocities [rad/s], monotonic time of the copy; then start angles and
-        # drive directions
-        self.angles = context.Array('d', 4 * cords + 1, lock=False)
+        # start angles [rad], drive directions, the number of copies made; then a ring of the
+        # copies: monotonic time, angles [rad], velocities [rad/s]
+        self.history = int(round(HISTORY_S / _COPY_PERIOD_S)) + _MARGIN
+        self.angles = context.Array('d', 2 * cords + 1 + self.history * (1 + 2 * cords),
+                                    lock=False)
         self.state = context.Array('d', self.layout[-1], lock=False)
         self._load_scale = 100.0 * robot.pulley_radius / robot.stall_torque
         self._bus_axes = []
@@ -92,9 +104,10 @@ class PlantLink:
         count = len(self.axes)
         self._bus_axes = [bus.axis(dxl_id) for dxl_id, _ in self.axes]
         shared = np.frombuffer(self.angles, dtype=float)
-        shared[2 * count:3 * count] = [a.position * ct.RAD_PER_TICK for a in self._bus_axes]
-        shared[3 * count:4 * count] = [-1.0 if a.register('DRIVE_MODE') & 0x01 else 1.0
-                                       for a in self._bus_axes]
+        shared[:count] = [a.position * ct.RAD_PER_TICK for a in self._bus_axes]
+        shared[count:2 * count] = [-1.0 if a.register('DRIVE_MODE') & 0x01 else 1.0
+                                   for a in self._bus_axes]
+        shared[2 * count] = 0.0
         self.couple(time.monotonic())
         bus.add_tick_listener(self.couple)
 
@@ -103,13 +116,60 @@ class PlantLink:
         count = len(self.axes)
         shared = np.frombuffer(self.angles, dtype=float)
         axes = self._bus_axes
-        shared[:count] = [a.position * ct.RAD_PER_TICK for a in axes]
-        shared[count:2 * count] = [a.velocity * ct.RAD_PER_TICK for a in axes]
-        shared[4 * count] = now
+        made = int(shared[2 * count])
+        self._ring()[made % self.history] = (
+            [now] + [a.position * ct.RAD_PER_TICK for a in axes]
+            + [a.velocity * ct.RAD_PER_TICK for a in axes])
+        shared[2 * count] = made + 1  # after the copy: a reader never sees it half written
         _, tensions_at, _, _, _ = self.layout
         state = np.frombuffer(self.state, dtype=float)
         for axis, (_, cord) in zip(axes, self.axes):
             axis.external_load_percent = float(state[tensions_at + cord] * self._load_scale)
+
+    def _ring(self) -> np.ndarray:
+        count = len(self.axes)
+        shared = np.frombuffer(self.angles, dtype=float)
+        return shared[2 * count + 1:].reshape(self.history, 1 + 2 * count)
+
+    def start_angles(self) -> np.ndarray:
+        """Return the axes' angles [rad] at attach (the reference pose), axes order."""
+        return np.array(np.frombuffer(self.angles, dtype=float)[:len(self.axes)])
+
+    def directions(self) -> np.ndarray:
+        """Return +1 or -1 per axis: -1 where DRIVE_MODE reverses it."""
+        count = len(self.axes)
+        return np.array(np.frombuffer(self.angles, dtype=float)[count:2 * count])
+
+    def angles_at(self, when: float) -> np.ndarray:
+        """
+        Return the axes' angles [rad] at monotonic time ``when`` (either process).
+
+        Between two copies, linear between them; after the latest, extrapolated with its
+        velocity for at most ``EXTRAPOLATE_S``; before the oldest kept (a physics more than
+        ``HISTORY_S`` behind), the oldest.
+        """
+        count = len(self.axes)
+        made = int(np.frombuffer(self.angles, dtype=float)[2 * count])
+        ring = self._ring()
+        newest = made - 1
+        latest = np.array(ring[newest % self.history])
+        if when >= latest[0]:
+            ahead = min(when - latest[0], EXTRAPOLATE_S)
+            return latest[1:1 + count] + latest[1 + count:] * ahead
+        low = max(0, made - self.history + _MARGIN)  # the oldest copy the writer leaves be
+        if when <= ring[low % self.history, 0]:
+            return np.array(ring[low % self.history, 1:1 + count])
+        high = newest  # ring[low] time < when < ring[high] time
+        while high - low > 1:
+            middle = (low + high) // 2
+            if ring[middle % self.history, 0] <= when:
+                low = middle
+            else:
+                high = middle
+        before, after = np.array(ring[low % self.history]), np.array(ring[high % self.history])
+        span = after[0] - before[0]
+        share = (when - before[0]) / span if span > 0 else 1.0
+        return before[1:1 + count] + share * (after[1:1 + count] - before[1:1 + count])
 
     def snapshot(self) -> PlantSnapshot:
         """Return the latest state the physics wrote (either process)."""
@@ -200,27 +260,24 @@ class PhysicsLoop:
     def advance(self, started: float, until: float, spools: np.ndarray,
                 max_chunks: int = 25) -> None:
         """
-        Step the physics toward ``until`` [s of simulated time] from the shared axis angles.
+        Step the physics toward ``until`` [s of simulated time] from the axes' history.
 
-        ``started`` is the monotonic time of simulated time 0; ``spools`` (cord order) is
-        updated in place with the cord paid out. At most ``max_chunks`` servo periods (50 ms)
-        at once, so the state is written between them.
+        ``started`` is the monotonic time of simulated time 0: each servo period pays out the
+        cord of the angles the axes had at ``started`` + its simulated end, however far
+        behind the wall clock the physics is. ``spools`` (cord order) is updated in place.
+        At most ``max_chunks`` servo periods (50 ms) at once, so the state is written between.
         """
-        robot, sim = self.link.robot, self.sim
-        count = len(self.link.axes)
-        cords = np.array([c for _, c in self.link.axes])
-        shared = np.frombuffer(self.link.angles, dtype=float)
-        start = np.array(shared[2 * count:3 * count])
-        direction = np.array(shared[3 * count:4 * count])
+        robot, sim, link = self.link.robot, self.sim, self.link
+        cords = np.array([c for _, c in link.axes])
+        start, direction = link.start_angles(), link.directions()
         reference = robot.geometry_d + self._l_ref
         steps = max(1, int(round(self._period / robot.timestep)))
-        copied = np.array(shared)  # a torn copy mixes two consecutive 5 ms ticks at most
-        base, rate, copied_at = copied[:count], copied[count:2 * count], copied[-1]
         chunks = 0
         while sim.time < until and chunks < max_chunks:
-            ahead = min(max(0.0, started + sim.time - copied_at), 0.05)
-            spools[cords] = reference + robot.pulley_radius * direction * (
-                base + rate * ahead - start)
+            # the angles at the end of the servo period, as the offline loop turns the servos
+            # a period before stepping the physics through it
+            angles = link.angles_at(started + sim.time + steps * robot.timestep)
+            spools[cords] = reference + robot.pulley_radius * direction * (angles - start)
             sim.set_spools(spools)
             sim.step(steps)
             chunks += 1
