@@ -185,7 +185,7 @@ def main() -> None:
                     f'{cpu / alone_cpu:.2f} x physics alone per CPU s ({wall / alone:.2f} by '
                     f'the wall clock; per repeat, CPU: {ratios})')
 
-        print(f'{world}: physics alone (rollout of the run\'s own controls) {alone:6.1f}x real '
+        print(f'{world}: physics alone (a rollout of the run controls) {alone:6.1f}x real '
               f'time, {alone_cpu:6.1f}x per CPU s (runs, wall/CPU: '
               f'{", ".join(f"{p[0]:.1f}/{p[1]:.1f}" for p in physics)}); the robot standing '
               f'(mj_step): {statistics.median(p[1] for p in standing):.1f}x per CPU s')
