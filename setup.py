@@ -20,6 +20,8 @@ EXECUTABLES = {
     'analyze': 'periwave_ros.analyze:main',
     'twin': 'periwave_ros.twin:main',
     'twin_sweep': 'periwave_ros.twin_sweep:main',
+    'twin_fit': 'periwave_ros.twin_fit:main',
+    'gait_search': 'periwave_ros.gait_search:main',
     'robot_markers': 'periwave_ros.robot_markers:main',
 }
 
@@ -33,12 +35,14 @@ setup(
         ('share/' + PACKAGE + '/params', glob('params/*.yaml')),
         # glob('params/*.yaml') does not descend: the protocols need their own entry
         ('share/' + PACKAGE + '/params/protocols', glob('params/protocols/*.yaml')),
-        ('share/' + PACKAGE + '/params/twin', glob('params/twin/*.yaml')),
+        ('share/' + PACKAGE + '/params/twin',
+         glob('params/twin/*.yaml') + glob('params/twin/*.csv')),
         ('share/' + PACKAGE + '/msg_docs', glob('msg_docs/*.md')),
         ('share/' + PACKAGE + '/foxglove', glob('share/foxglove/*.json')),
     ],
     install_requires=['setuptools', 'numpy', 'PyYAML', 'dynamixel-sdk', 'mcap',
-                      'mcap-ros2-support', 'pyserial'],
+                      'mcap-ros2-support', 'pyserial',
+                      'optuna>=4.0', 'cma>=3.3'],  # twin_fit, gait_search
     zip_safe=True,
     maintainer='periwave_ros maintainers',
     maintainer_email='maintainers@periwave-ros.org',

@@ -13,7 +13,10 @@ geometry_msgs/PoseStamped, the module centres' mean and the head's orientation),
 puts the robot back at the start, as a lab places the robot between trials.
 
     twin [--ids 1-8] [--baud 1000000] [--pace] [--return-delay-us US] [--link PATH]
-         [--ros-args -p world:=step -p step_height:=0.12 ...]
+         [--params-file fitted.yaml] [--ros-args -p world:=step -p step_height:=0.12 ...]
+
+``--params-file`` builds the robot and terrain with a model file's values (``twin_fit``'s
+fitted.yaml, :mod:`periwave_ros.core.twin.params_file`).
 """
 
 import argparse
@@ -41,7 +44,7 @@ def _pose(position, quaternion):
     return pose
 
 
-def _make_node(link: PlantLink, ready):
+def _make_node(link: PlantLink, ready, terrain_extra=None):
     """Build the twin node (child process): parameters, physics, publishers."""
     from geometry_msgs.msg import PoseArray, PoseStamped
     from periwave_ros.core.twin.model import TerrainParams
@@ -62,7 +65,8 @@ def _make_node(link: PlantLink, ready):
             p = self._params.values
             self._loop = None
             terrain = TerrainParams(kind=p.world, seed=p.seed, step_height=p.step_height,
-                                    step_distance=p.step_distance, side=p.terrain_side)
+                                    step_distance=p.step_distance, side=p.terrain_side,
+                                    **(terrain_extra or {}))
             self._loop = PhysicsLoop(link, terrain, l_ref=p.l_ref).start()
             self._frame = p.frame_id
             self._pose_pub = self.create_publisher(PoseStamped, p.pose_topic, 10)
@@ -130,13 +134,13 @@ def _make_node(link: PlantLink, ready):
     return TwinNode()
 
 
-def _child(link: PlantLink, ros_args, ready) -> None:
+def _child(link: PlantLink, ros_args, ready, terrain_extra=None) -> None:
     """Child process: the ROS node and the physics until SIGINT."""
     from periwave_ros.core.twin.model import ModelError
     from periwave_ros.ros_main import run_node
     signal.signal(signal.SIGTERM, _interrupt)
     exit_with_parent(os.getppid())  # SIGTERM (a clean close) if the bus process is killed
-    sys.exit(run_node(lambda: _make_node(link, ready), ros_args, name='twin',
+    sys.exit(run_node(lambda: _make_node(link, ready, terrain_extra), ros_args, name='twin',
                       startup_errors=(ModelError, ValueError)))
 
 
@@ -152,7 +156,29 @@ def build_parser() -> argparse.ArgumentParser:
                         help='also make PATH a symlink to the device')
     parser.add_argument('--parent-pid', type=int, default=None, metavar='PID',
                         help='stop when process PID ends (bringup passes its own PID)')
+    parser.add_argument('--params-file', metavar='FILE', default='',
+                        help="model parameters of the robot and terrain (twin_fit's "
+                             'fitted.yaml; not a ROS parameter file)')
     return parser
+
+
+#: terrain values the node takes as ROS parameters: a model file may not set them as well
+NODE_TERRAIN_PARAMS = {'terrain_step_height': 'step_height',
+                       'terrain_step_distance': 'step_distance'}
+
+
+def _model(path: str):
+    """Return (RobotParams, TerrainParams keywords) of a model file ('' : the defaults)."""
+    from periwave_ros.core.twin import params_file
+    if not path:
+        return RobotParams(), {}
+    values = params_file.load(path)
+    for key, name in NODE_TERRAIN_PARAMS.items():
+        if key in values:
+            raise ValueError(f'--params-file {path}: {key} is the node parameter {name}: set '
+                             f'it with --ros-args -p {name}:=VALUE')
+    robot, terrain = params_file.split(values)
+    return RobotParams(**robot), terrain
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -163,8 +189,11 @@ def main(argv: Optional[List[str]] = None) -> int:
         split = argv.index('--ros-args')
         argv, ros_args = argv[:split], ['twin'] + argv[split:]
     args = build_parser().parse_args(argv)
-    robot = RobotParams()
     try:
+        robot, terrain_extra = _model(args.params_file)
+        if terrain_extra:
+            from periwave_ros.core.twin.model import TerrainParams
+            TerrainParams(**terrain_extra)  # refused here, not in the child
         ids = parse_ids(args.ids)
         if len(ids) != 2 * robot.num_joints:
             raise ValueError(f'--ids {args.ids}: the twin needs {2 * robot.num_joints} axes, '
@@ -185,7 +214,8 @@ def main(argv: Optional[List[str]] = None) -> int:
                                           int(round(args.return_delay_us / 2.0)))
     link.attach(bus)  # start angles and directions, before the physics reads them
     ready = context.Event()
-    child = context.Process(target=_child, args=(link, ros_args, ready), name='twin_node')
+    child = context.Process(target=_child, args=(link, ros_args, ready, terrain_extra),
+                            name='twin_node')
     child.start()
     while not ready.wait(0.1):
         if not child.is_alive() or stop.is_set():
