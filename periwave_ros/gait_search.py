@@ -147,6 +147,12 @@ def _cell(value):
     return value
 
 
+def _run_progress(done: int, total: int) -> None:
+    """Show the runs of the batch under way on one stderr line (evaluations: stdout)."""
+    print(f'\rgait_search: {done}/{total} runs of this batch',
+          end='\n' if done == total else '', file=sys.stderr, flush=True)
+
+
 def _evaluator(runner, args, fixed, overrides, cycles, repeats):
     cord_model = overrides.get('cord_model')
 
@@ -161,7 +167,8 @@ def _evaluator(runner, args, fixed, overrides, cycles, repeats):
                                                            overrides)
             spans.append((len(runs), len(mine)))
             runs += mine
-        rows = runner.run_all(runs, func=search.run_safe) if runs else []
+        rows = runner.run_all(runs, func=search.run_safe, progress=_run_progress) \
+            if runs else []
         wall = (time.monotonic() - started) / max(1, len(candidates))
         results = []
         for gait, reason, (at, count) in zip(gaits, reasons, spans):

@@ -153,7 +153,7 @@ def _evaluator(runner, targets, overrides, scale=None):
         started = time.monotonic()
         plans = [fit.plan_runs(targets, values, overrides) for values in candidates]
         runs = [run for plan in plans for run in plan.runs]
-        rows = runner.run_all(runs, func=fit.run_safe)
+        rows = runner.run_all(runs, func=fit.run_safe, progress=_run_progress)
         wall = (time.monotonic() - started) / max(1, len(candidates))
         results, at = [], 0
         for plan in plans:
@@ -168,6 +168,12 @@ def _evaluator(runner, targets, overrides, scale=None):
                              'wall_time_s': wall, 'error': failure}))
         return results
     return evaluate
+
+
+def _run_progress(done: int, total: int) -> None:
+    """Show the runs of the batch under way on one stderr line (evaluations: stdout)."""
+    print(f'\rtwin_fit: {done}/{total} runs of this batch', end='\n' if done == total else '',
+          file=sys.stderr, flush=True)
 
 
 def _final(runner, train, held, targets, overrides, best, first, start):
