@@ -86,6 +86,21 @@ def test_the_paper_targets_cite_a_source_and_plan_feasible_runs():
     sweep.check(fit.plan_runs(targets, {}, {}).runs)  # every row runs on the twin as given
 
 
+@pytest.mark.parametrize('quantity,relation,value,predicted,error', [
+    ('bl_per_cycle', '=', 0.25, 0.20, -0.05),
+    ('climb_probability', '>', 0.0, 0.0, -0.1),      # no climb: "climbs" does not hold
+    ('climb_probability', '>', 0.0, 0.1, 0.0),       # one in ten: it holds
+    ('peristalsis_ratio', '>', 1.0, 1.2, -0.3),      # not "substantially greater than 1"
+    ('peristalsis_ratio', '>', 1.0, 4.0, 0.0),
+    ('climb_probability', '<', 0.5, 0.45, 0.05),
+    ('climb_probability', '<', 0.5, 0.3, 0.0),
+])
+def test_errors_of_values_and_of_strict_relations(quantity, relation, value, predicted,
+                                                  error):
+    target = fit.Target('a', quantity, relation, value, 0.0, ())
+    assert target.error(predicted) == pytest.approx(error)
+
+
 def test_holdout_is_chosen_by_the_seed():
     targets = [fit.Target(f'r{i}', 'bl_per_cycle', '=', 0.1 * i, 0.0, (('phi', i),))
                for i in range(12)]

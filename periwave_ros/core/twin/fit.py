@@ -12,8 +12,9 @@ Targets are rows of measured results, each at one gait setting:
   cycles, repeats, settings, source``. ``quantity`` is ``bl_per_cycle``,
   ``climb_probability`` or ``peristalsis_ratio`` ((D_p - D_np) x body length / delta_l, from
   the setting and the same setting at delta_l = 0, as analyze defines it); ``relation`` is
-  ``=`` (a measured value), ``>`` or ``<`` (what the text states without a number: the error
-  is how far the prediction is on the wrong side); ``settings`` holds further run settings
+  ``=`` (a measured value), ``>`` or ``<`` (what the text states without a number, strict
+  by one tolerance: the error is how far the prediction falls short of value +- tolerance);
+  ``settings`` holds further run settings
   as ``key=value`` pairs separated by ``;``.
 
 A candidate set of parameters is scored on the training rows by the mean squared error in
@@ -77,13 +78,19 @@ class Target:
         return max(self.std if math.isfinite(self.std) else 0.0, TOLERANCE[self.quantity])
 
     def error(self, predicted: float) -> float:
-        """Return prediction minus measurement (0 where a stated relation holds)."""
+        """
+        Return prediction minus measurement (0 where a stated relation holds).
+
+        A relation is strict by one tolerance: ``> 0`` in probability holds from 0.1 (one
+        success in ten trials), ``> 1`` in peristalsis ratio from 1.5 ("substantially
+        greater than 1"); below that the error is the shortfall.
+        """
         if not math.isfinite(predicted):
             return math.nan
         if self.relation == '>':
-            return min(0.0, predicted - self.value)
+            return min(0.0, predicted - (self.value + self.tolerance))
         if self.relation == '<':
-            return max(0.0, predicted - self.value)
+            return max(0.0, predicted - (self.value - self.tolerance))
         return predicted - self.value
 
 
