@@ -20,6 +20,8 @@ EXECUTABLES = {
     'analyze': 'periwave_ros.analyze:main',
     'twin': 'periwave_ros.twin:main',
     'twin_sweep': 'periwave_ros.twin_sweep:main',
+    'twin_fit': 'periwave_ros.twin_fit:main',
+    'gait_search': 'periwave_ros.gait_search:main',
     'robot_markers': 'periwave_ros.robot_markers:main',
 }
 
@@ -33,7 +35,8 @@ setup(
         ('share/' + PACKAGE + '/params', glob('params/*.yaml')),
         # glob('params/*.yaml') does not descend: the protocols need their own entry
         ('share/' + PACKAGE + '/params/protocols', glob('params/protocols/*.yaml')),
-        ('share/' + PACKAGE + '/params/twin', glob('params/twin/*.yaml')),
+        ('share/' + PACKAGE + '/params/twin',
+         glob('params/twin/*.yaml') + glob('params/twin/*.csv')),
         ('share/' + PACKAGE + '/msg_docs', glob('msg_docs/*.md')),
         ('share/' + PACKAGE + '/foxglove', glob('share/foxglove/*.json')),
         ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
