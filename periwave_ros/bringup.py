@@ -293,6 +293,9 @@ def parse_args(argv):
     parser.add_argument('--world', choices=('flat', 'step', 'rugose'), default=None,
                         help='run on the MuJoCo digital twin on this ground (periwave_ros.twin) '
                              'instead of the bare virtual bus')
+    parser.add_argument('--twin-params', metavar='FILE', default='',
+                        help="with --world: the twin's model parameters (a twin_fit "
+                        "fitted.yaml, or any file of twin_params: e.g. leg_model: rigid)")
     parser.add_argument('--return-delay-us', type=float, default=0.0,
                         help='virtual bus: status return delay [us] (servo default 500; labs '
                         'set 0, as the bridge advises)')
@@ -437,6 +440,14 @@ def check_args(args) -> None:
         if not 0 <= args.virtual_bus_priority <= realtime.MAX_PRIORITY:
             raise ArgError(f'--virtual-bus-priority = {args.virtual_bus_priority}: must be '
                            f'within [0, {realtime.MAX_PRIORITY}]')
+    if args.twin_params:
+        if not args.world:
+            raise ArgError(f'--twin-params {args.twin_params}: only with --world (the twin)')
+        from periwave_ros.core.twin import params_file
+        try:  # the twin would refuse it after the stack came up
+            params_file.load(args.twin_params)
+        except params_file.ParamsFileError as error:
+            raise ArgError(f'--twin-params: {error}') from None
     for option, value in (('--homing-timeout', args.homing_timeout),
                           ('--timeout', args.timeout)):
         if value is not None and not 0.0 < value < math.inf:
@@ -1075,6 +1086,7 @@ def start_virtual_servos(args) -> Tuple[subprocess.Popen, str]:
                '--baud', str(args.baud), '--return-delay-us', str(args.return_delay_us),
                '--parent-pid', str(os.getpid())] + ([] if args.no_pace else ['--pace']) + (
         ['--priority', str(args.virtual_bus_priority)] if args.virtual_bus_priority else []) + (
+        ['--params-file', args.twin_params] if args.world and args.twin_params else []) + (
         ['--ros-args', '-p', f'world:={args.world}'] if args.world else [])
     process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True,
                                start_new_session=True)

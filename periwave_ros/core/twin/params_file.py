@@ -1,9 +1,10 @@
 """
 Model parameter files: the twin's robot and terrain values, as ``twin_fit`` writes them.
 
-One YAML mapping whose ``twin_params`` key maps parameter names to numbers: any numeric
+One YAML mapping whose ``twin_params`` key maps parameter names to values: any numeric
 field of :class:`periwave_ros.core.twin.model.RobotParams` by its name, any numeric field of
-:class:`periwave_ros.core.twin.model.TerrainParams` as ``terrain_NAME``::
+:class:`periwave_ros.core.twin.model.TerrainParams` as ``terrain_NAME``, and the named choices
+of RobotParams (``leg_model: rigid``, ``solver_cone``)::
 
     twin_params:
       tip_friction: 0.62
@@ -47,14 +48,28 @@ def numeric_params() -> Dict[str, Tuple[type, Any]]:
     return out
 
 
+def choice_params() -> Dict[str, str]:
+    """Return every model parameter that is a named choice (``leg_model``): name -> default."""
+    from periwave_ros.core.twin.model import RobotParams
+    return {f.name: f.default for f in fields(RobotParams)
+            if f.default is not MISSING and isinstance(f.default, str)}
+
+
 def check_params(values: Mapping[str, Any], source: str = 'parameters') -> Dict[str, Any]:
-    """Check names and values (known, numeric, finite, an int where it counts)."""
+    """Check names and values (known, numeric, finite, an int where it counts; or a choice)."""
     known = numeric_params()
+    choices = choice_params()
     out: Dict[str, Any] = {}
     for name, value in values.items():
+        if name in choices:  # the model checks the word itself (RobotParams: ModelError)
+            if not isinstance(value, str):
+                raise ParamsFileError(f'{source}: {name} = {value!r}: expected a word '
+                                      f'(default {choices[name]!r})')
+            out[name] = value
+            continue
         if name not in known:
-            raise ParamsFileError(f'{source}: {name!r} is not a numeric model parameter; '
-                                  'known: ' + ', '.join(sorted(known)))
+            raise ParamsFileError(f'{source}: {name!r} is not a model parameter; '
+                                  'known: ' + ', '.join(sorted(set(known) | set(choices))))
         kind, _ = known[name]
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ParamsFileError(f'{source}: {name} = {value!r}: expected a number')
