@@ -295,7 +295,7 @@ def parse_args(argv):
                              'instead of the bare virtual bus')
     parser.add_argument('--twin-params', metavar='FILE', default='',
                         help="with --world: the twin's model parameters (a twin_fit "
-                        "fitted.yaml, or any file of twin_params: e.g. leg_model: rigid)")
+                        'fitted.yaml, or any file of twin_params: e.g. leg_model: rigid)')
     parser.add_argument('--return-delay-us', type=float, default=0.0,
                         help='virtual bus: status return delay [us] (servo default 500; labs '
                         'set 0, as the bridge advises)')

@@ -105,7 +105,7 @@ def test_a_protocol_on_the_twin_places_the_robot_and_takes_its_outcome_from_twin
 @pytest.mark.parametrize('args, said', [
     (['--twin-params', 'MODEL'], '--twin-params MODEL: only with --world'),
     (['--world', 'flat', '--twin-params', 'MISSING'], '--twin-params: MISSING'),
-    (['--world', 'flat', '--twin-params', 'BAD'], "leg_model = 3: expected a word"),
+    (['--world', 'flat', '--twin-params', 'BAD'], 'leg_model = 3: expected a word'),
 ])
 def test_twin_params_are_checked_before_anything_starts(args, said, tmp_path):
     (tmp_path / 'MODEL').write_text(yaml.safe_dump({'twin_params': RIGID_LEGS}))
