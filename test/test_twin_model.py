@@ -273,10 +273,10 @@ def test_a_pair_of_legs_on_top_of_the_step_is_a_climb(side):
     assert sim.pair_on_step()
 
 
-def test_readme_lists_every_twin_parameter_with_its_source():
+def test_the_docs_list_every_twin_parameter_with_its_source():
     from periwave_ros.core.twin.node_config import TWIN_TABLE
     with open(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                           'README.md'), encoding='utf-8') as handle:
+                           'docs', 'twin_model.md'), encoding='utf-8') as handle:
         readme = handle.read()
     assert TWIN_TABLE.markdown_rows() in readme
     for name, _, _, source in ROBOT.describe():

@@ -23,7 +23,7 @@ cord, as in Eq. 3.
 
 Every default says where it comes from: ``paper`` (section II), ``e-Manual`` (ROBOTIS
 2XL430-W250 specifications), or ``assumed`` (not given anywhere we could read; change it and
-see the sensitivity study in the README).
+see the sensitivity study in docs/twin_model.md).
 """
 
 from dataclasses import dataclass, field, fields
@@ -269,7 +269,7 @@ class RobotParams:
         return self.axis_height + self.module_diameter / 2
 
     def describe(self) -> List[Tuple[str, object, str, str]]:
-        """(name, value, unit, source) of every parameter, for the README and results."""
+        """(name, value, unit, source) of every parameter, for docs/twin_model.md and results."""
         return [(f.name, getattr(self, f.name), f.metadata['unit'], f.metadata['source'])
                 for f in fields(self)]
 
