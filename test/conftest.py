@@ -62,13 +62,39 @@ def pytest_report_header(config):
             f'PERIWAVE_TEST_TIMEOUT_SCALE={_timeout_scale():g}')
 
 
+_PRIVATE_DOMAIN = []  # (domain id, lock handle) of private_rclpy_context, claimed once
+
+
+def _private_domain_id() -> int:
+    if not _PRIVATE_DOMAIN:
+        _PRIVATE_DOMAIN.append(_claim_domain_id())
+    return _PRIVATE_DOMAIN[0][0]
+
+
 @pytest.fixture
 def rclpy_context():
     """Yield an initialised rclpy Context of the test's own, shut down afterwards."""
+    yield from _context(None)
+
+
+@pytest.fixture
+def private_rclpy_context():
+    """
+    The same, in a ROS domain of the session's own that no subprocess of the tests joins.
+
+    For in-process nodes that a later test's stack must never see: the in-process bridges of
+    test_dynamixel_bridge stayed in the graph after their context was destroyed (a handle
+    still held somewhere keeps rcl from finishing it), and every later ``bringup`` refused
+    the domain for "another periwave stack: node /dynamixel_bridge".
+    """
+    yield from _context(_private_domain_id())
+
+
+def _context(domain_id):
     import rclpy
     from rclpy.context import Context
     context = Context()
-    rclpy.init(context=context)
+    rclpy.init(context=context, domain_id=domain_id)
     try:
         yield context
     finally:

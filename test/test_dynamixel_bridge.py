@@ -725,6 +725,12 @@ class Rig:
 
 
 @pytest.fixture
+def rclpy_context(private_rclpy_context):
+    """This file's in-process bridges keep to a domain of their own (see conftest)."""
+    return private_rclpy_context
+
+
+@pytest.fixture
 def rig(rclpy_context, tmp_path):
     made = []
 
