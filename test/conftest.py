@@ -80,7 +80,7 @@ def rclpy_context():
 @pytest.fixture
 def private_rclpy_context():
     """
-    The same, in a ROS domain of the session's own that no subprocess of the tests joins.
+    Yield the same, in a ROS domain of the session's own that no subprocess joins.
 
     For in-process nodes that a later test's stack must never see: the in-process bridges of
     test_dynamixel_bridge stayed in the graph after their context was destroyed (a handle

@@ -726,7 +726,7 @@ class Rig:
 
 @pytest.fixture
 def rclpy_context(private_rclpy_context):
-    """This file's in-process bridges keep to a domain of their own (see conftest)."""
+    """Return this file's context: its in-process bridges keep to a domain of their own."""
     return private_rclpy_context
 
 
