@@ -9,8 +9,9 @@ and ``motor_states``: it pauses the gait (the commanded pose holds) when the bri
 falls silent, and refuses ``~/start`` until the bridge follows again. It refuses to start
 beside a node of its own name, and pauses while ``joint_targets`` has a second publisher.
 Parameters: see docs/parameters.md or ``periwave_ros.core.config.GAIT_SPECS``. All wave
-logic lives in ``periwave_ros.core.gait``. A live change is slewed slower, and a start or stop ramp stretched,
-when the wave needs it (``periwave_ros.core.feasibility.Adapter``); each is logged once.
+logic lives in ``periwave_ros.core.gait``. A live change is slewed slower, and a start or
+stop ramp stretched, when the wave needs it (``periwave_ros.core.feasibility.Adapter``); each
+is logged once.
 """
 
 import math
