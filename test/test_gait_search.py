@@ -29,9 +29,12 @@ def _evaluations(out):
 @pytest.mark.parametrize('gait,feasible', [
     ({'phi': 4.712, 'a_vert_deg': 35.0, 'delta_l': 0.01, 'k': 1.0, 'frequency': 0.05,
       'ramp_time': 2.0}, True),
-    # pulley speed during the 1 s ramp: the gait node refuses it (needs >= 1.13 s)
+    # a 1 s ramp the wave needs longer (1.14 s): the gait node stretches it (issue 21.3)
     ({'phi': 4.712, 'a_vert_deg': 35.0, 'delta_l': 0.01, 'k': 1.0, 'frequency': 0.15,
-      'ramp_time': 1.0}, False),
+      'ramp_time': 1.0}, True),
+    # pulley speed of the wave itself at 0.5 Hz (about 13 rad/s): no ramp helps, refused
+    ({'phi': 4.712, 'a_vert_deg': 35.0, 'delta_l': 0.01, 'k': 1.0, 'frequency': 0.5,
+      'ramp_time': 2.0}, False),
     # l = l_ext + delta_l = 45 mm: beyond joint_length_max (35 mm)
     ({'phi': 4.712, 'a_vert_deg': 35.0, 'delta_l': 0.03, 'k': 1.0, 'frequency': 0.02,
       'ramp_time': 2.0}, False),
