@@ -11,7 +11,7 @@ export PYTHONPATH="$SITE${PYTHONPATH:+:$PYTHONPATH}"
 export AMENT_PREFIX_PATH="$ROOT/install/periwave_ros:$VENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
 export PATH="$ROOT/install/periwave_ros/lib/periwave_ros:$VENV/bin:$PATH"
 echo "== pytest (package from $SITE)"
-"$VENV/bin/pytest" -p no:cacheprovider test "$@"
+"$VENV/bin/pytest" -p no:cacheprovider --durations=25 test "$@"
 status=$?
 if [ "$status" = 5 ]; then
   echo "pytest collected no tests: that is a failure here" >&2
