@@ -30,16 +30,9 @@ import time
 
 from periwave_ros.core.twin import optimize, params_file, search, sweep
 
-SIGNAL_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
+_cell = optimize.csv_cell  # one CSV cell
+
 DEFAULT_CYCLES = {'flat': 2, 'step': 5, 'rugose': 5}
-
-
-class _Stopped(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread as Ctrl-C is."""
-
-
-def _on_sigterm(signum, frame):
-    raise _Stopped('stopped by SIGTERM')
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -137,14 +130,6 @@ class _TrialsFile:
 
     def close(self) -> None:
         self._handle.close()
-
-
-def _cell(value):
-    if value is None:
-        return ''
-    if isinstance(value, float):
-        return '' if not math.isfinite(value) else f'{value:.6g}'
-    return value
 
 
 def _run_progress(done: int, total: int) -> None:
@@ -246,7 +231,7 @@ def main(argv=None) -> int:
         return 2
     trials = _TrialsFile(os.path.join(args.out, 'search_trials.csv'))
     evaluations, stopped, started = [], '', time.monotonic()
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    previous = signal.signal(signal.SIGTERM, sweep.raise_term_stop)
 
     def told(evaluation):
         evaluations.append(evaluation)
@@ -297,7 +282,7 @@ def main(argv=None) -> int:
     if stopped:
         print(f'gait_search: {stopped}: PARTIAL, {len(evaluations)} of {args.budget} '
               f'evaluations kept in {args.out}', file=sys.stderr)
-        return SIGNAL_STATUS[signal.SIGTERM if 'SIGTERM' in stopped else signal.SIGINT]
+        return sweep.SIGNAL_STATUS[signal.SIGTERM if 'SIGTERM' in stopped else signal.SIGINT]
     return status
 
 

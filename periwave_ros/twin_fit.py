@@ -31,15 +31,7 @@ import time
 
 from periwave_ros.core.twin import fit, optimize, params_file, sweep
 
-SIGNAL_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
-
-
-class _Stopped(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread as Ctrl-C is."""
-
-
-def _on_sigterm(signum, frame):
-    raise _Stopped('stopped by SIGTERM')
+_cell = optimize.csv_cell  # one CSV cell
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -139,14 +131,6 @@ class _TrialsFile:
         self._handle.close()
 
 
-def _cell(value):
-    if value is None:
-        return ''
-    if isinstance(value, float):
-        return '' if not math.isfinite(value) else f'{value:.6g}'
-    return value
-
-
 def _evaluator(runner, targets, overrides, scale=None):
     """Return the batch evaluator: every candidate's runs in one go on the runner."""
     def evaluate(candidates):
@@ -234,7 +218,7 @@ def main(argv=None) -> int:
     from periwave_ros.core.twin import fit_report
     trials = _TrialsFile(os.path.join(args.out, 'fit_trials.csv'), dims)
     started = time.monotonic()
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    previous = signal.signal(signal.SIGTERM, sweep.raise_term_stop)
     evaluations, stopped, final = [], '', None
     state = {'best': None}
 
@@ -287,7 +271,7 @@ def main(argv=None) -> int:
     if stopped:
         print(f'twin_fit: {stopped}: PARTIAL, {len(evaluations)} of {args.budget} evaluations '
               f'kept in {args.out}', file=sys.stderr)
-        return SIGNAL_STATUS[signal.SIGTERM if 'SIGTERM' in stopped else signal.SIGINT]
+        return sweep.SIGNAL_STATUS[signal.SIGTERM if 'SIGTERM' in stopped else signal.SIGINT]
     return 0 if best is not None else 1
 
 

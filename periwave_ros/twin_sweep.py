@@ -29,9 +29,6 @@ import time
 from periwave_ros.core.twin import sweep
 from periwave_ros.core.twin.model import TERRAINS
 
-#: exit status of a sweep stopped by a signal (128 + the signal's number, as a shell says)
-SIGNAL_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
-
 
 def _parse_set(items):
     out = {}
@@ -48,14 +45,6 @@ def _progress(done: int, total: int, started: float) -> None:
     eta = elapsed / done * (total - done) if done else 0.0
     print(f'\rtwin_sweep: {done}/{total} runs, {elapsed:.0f} s, ETA {eta:.0f} s',
           end='' if done < total else '\n', file=sys.stderr, flush=True)
-
-
-class _Stopped(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread as Ctrl-C is (the same clean stop)."""
-
-
-def _on_sigterm(signum, frame):
-    raise _Stopped('stopped by SIGTERM')
 
 
 def _overrides(args):
@@ -172,7 +161,7 @@ def main(argv=None) -> int:
     journal.start(kept)
     sweep.write_state(args.out, done=len(kept), total=len(runs), reason='running',
                       resume_command=_resume_command(argv))
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    previous = signal.signal(signal.SIGTERM, sweep.raise_term_stop)
     stopped = None
     try:
         with sweep.Runner(args.workers, client=client, render_root=render_root) as runner:
@@ -201,8 +190,8 @@ def main(argv=None) -> int:
     if stopped is not None:
         print(f'twin_sweep: {stopped.reason}: PARTIAL, {len(rows)} of {len(runs)} runs kept in '
               f'{args.out}; finish with: {_resume_command(argv)}', file=sys.stderr)
-        return SIGNAL_STATUS[signal.SIGTERM if 'SIGTERM' in stopped.reason
-                             else signal.SIGINT]
+        return sweep.SIGNAL_STATUS[signal.SIGTERM if 'SIGTERM' in stopped.reason
+                                   else signal.SIGINT]
     if render_root:
         print(f'twin_sweep: frames under {render_root}/setting*_repeat*/')
     wall = time.monotonic() - started

@@ -185,6 +185,15 @@ class _Cma:
             self._pending = []
 
 
+def csv_cell(value):
+    """Return ``value`` for a CSV cell: '' for None or a non-finite float, 6 digits for a float."""
+    if value is None:
+        return ''
+    if isinstance(value, float):
+        return '' if not math.isfinite(value) else f'{value:.6g}'
+    return value
+
+
 def best(evaluations: Sequence[Evaluation]) -> Optional[Evaluation]:
     """Return the evaluation of lowest loss (the first of equals), None if none scored."""
     scored = [e for e in evaluations if e.loss is not None and math.isfinite(e.loss)]

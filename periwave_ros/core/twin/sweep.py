@@ -26,6 +26,19 @@ from urllib.parse import urlsplit
 from periwave_ros.core.twin.offline import MEASURED_KEYS, run_setting, SettingError
 import yaml
 
+#: exit status of a twin tool stopped by a signal (as a shell reports it)
+SIGNAL_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+
+class TermStop(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread as Ctrl-C is (the same clean stop)."""
+
+
+def raise_term_stop(signum, frame):
+    """Turn SIGTERM into :class:`TermStop` (``signal.signal(signal.SIGTERM, ...)``)."""
+    raise TermStop('stopped by SIGTERM')
+
+
 PROTOCOL_KEYS = ('name', 'description', 'fixed', 'grid', 'repeats', 'cycles', 'seed', 'world')
 TIMING_KEYS = ('wall_time_s', 'real_time_factor')
 #: gait parameters of a trials protocol that the offline twin plays (the rate limits only
